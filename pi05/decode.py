@@ -22,7 +22,16 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from pi05 import flow
 from pi05.nn import KVCache
-from pi05.vla import VLA, Observation, _streams, expert_velocity, initial_noise, prefill, present
+from pi05.vla import (
+    VLA,
+    Observation,
+    _streams,
+    expert_velocity,
+    flow_modulations,
+    initial_noise,
+    prefill,
+    present,
+)
 
 
 class Generated(eqx.Module):
@@ -128,10 +137,11 @@ def infer(
         [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
     )
 
-    def velocity(x, t):
+    def velocity(x, t, mod=None):
         return expert_velocity(
-            model, obs, gen.cache, visible, gen.next_position, x, jnp.broadcast_to(t, (b,))
+            model, obs, gen.cache, visible, gen.next_position, x, jnp.broadcast_to(t, (b,)), mod
         )
 
-    actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll)
+    mods = flow_modulations(model, b, num_steps)
+    actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)
     return Inferred(gen.tokens, gen.lengths, actions)

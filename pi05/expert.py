@@ -66,10 +66,13 @@ class Pi05ActionHead(eqx.Module):
     ) -> Suffix:
         del state  # π0.5 reads the state from the prompt (discretised text), not from a token.
         tokens = self.action_in_proj(x_t)
-        emb = posemb_sincos(time, tokens.shape[-1]).astype(tokens.dtype)
-        cond = jax.nn.swish(self.time_mlp_out(jax.nn.swish(self.time_mlp_in(emb))))
         h = x_t.shape[1]
-        return Suffix(tokens, jnp.arange(h) == 0, cond)
+        return Suffix(tokens, jnp.arange(h) == 0, self.time_cond(time, tokens.dtype))
+
+    def time_cond(self, time: Float[Array, " b"], dtype) -> Float[Array, "b w"]:
+        """The adaRMS conditioning vector of flow time `time`."""
+        emb = posemb_sincos(time, self.time_mlp_in.kernel.shape[0]).astype(dtype)
+        return jax.nn.swish(self.time_mlp_out(jax.nn.swish(self.time_mlp_in(emb))))
 
     def velocity(self, suffix_out: Float[Array, "b t w"], horizon: int) -> Float[Array, "b h a"]:
         return self.action_out_proj(suffix_out[:, -horizon:])
@@ -106,6 +109,10 @@ class Pi0ActionHead(eqx.Module):
         # The state token is its own causal block; the action tokens start the next one.
         ar = jnp.concatenate([jnp.ones((2,), bool), jnp.zeros((h - 1,), bool)])
         return Suffix(jnp.concatenate([state_token, fused], axis=1), ar, None)
+
+    def time_cond(self, time: Float[Array, " b"], dtype) -> None:
+        """π0 conditions no norm on the time (it is fused into the action tokens)."""
+        del time, dtype
 
     def velocity(self, suffix_out: Float[Array, "b t w"], horizon: int) -> Float[Array, "b h a"]:
         return self.action_out_proj(suffix_out[:, -horizon:])

@@ -9,6 +9,7 @@ has frequencies up to ~1571 rad per unit time, so exact decimal times would shif
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -40,18 +41,26 @@ def euler_times(num_steps: int) -> Float[Array, " n"]:
 
 
 def integrate(
-    velocity: Callable[[Float[Array, "b h a"], Float[Array, ""]], Float[Array, "b h a"]],
+    velocity: Callable[..., Float[Array, "b h a"]],
     noise: Float[Array, "b h a"],
     num_steps: int,
     unroll: bool = False,
+    per_step: Any = None,
 ) -> Float[Array, "b h a"]:
-    """Euler from x = noise at t = 1 to t = 0: x += dt · v(x, t)."""
+    """Euler from x = noise at t = 1 to t = 0: x += dt · v(x, t).
+
+    `per_step`, a pytree with a leading axis of `num_steps`, is sliced per step and passed as a third
+    argument, `v(x, t, per_step[i])` (values that depend only on the step, computed ahead).
+    """
     if num_steps < 1:
         raise ValueError(f"num_steps: expected >= 1, got {num_steps}")
     dt = jnp.asarray(-1.0 / num_steps, noise.dtype)
 
-    def step(x, t):
-        return x + dt * velocity(x, t).astype(x.dtype), None
+    def step(x, inputs):
+        t, extra = inputs
+        v = velocity(x, t) if per_step is None else velocity(x, t, extra)
+        return x + dt * v.astype(x.dtype), None
 
-    x, _ = jax.lax.scan(step, noise, euler_times(num_steps), unroll=num_steps if unroll else 1)
+    xs = (euler_times(num_steps), per_step)
+    x, _ = jax.lax.scan(step, noise, xs, unroll=num_steps if unroll else 1)
     return x

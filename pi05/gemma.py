@@ -27,7 +27,17 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from pi05.nn import AdaRMSNorm, Embedder, GeGLU, KVCache, RMSNorm, apply_rope, attend, dense_init
+from pi05.nn import (
+    AdaRMSNorm,
+    Embedder,
+    GeGLU,
+    KVCache,
+    Modulation,
+    RMSNorm,
+    apply_rope,
+    attend,
+    dense_init,
+)
 from pi05.nn.attention import AttentionImpl
 
 Remat = Literal["none", "full", "dots"]
@@ -94,6 +104,20 @@ class StreamBlock(eqx.Module):
         self.mlp = GeGLU(d, cfg.mlp_dim, key=kmlp)
 
 
+class StreamModulation(eqx.Module):
+    """One adaptive stream's norm modulations computed ahead for every layer (see `Mixture.modulations`).
+
+    `flow_modulations` stacks one per Euler step on a leading axis (`*s`), which the flow loop slices.
+    """
+
+    attn: Float[Array, "*s l b m"]
+    ffw: Float[Array, "*s l b m"]
+    final: Float[Array, "*s b m"]
+
+
+Cond = Array | StreamModulation | None  # per stream: a conditioning vector, precomputed modulations, or none
+
+
 def _residual(x: Array, y: Array, gate: Array | None) -> Array:
     return x + y if gate is None else x + y * gate.astype(y.dtype)
 
@@ -107,18 +131,21 @@ class MixtureBlock(eqx.Module):
     def __call__(
         self,
         xs: Sequence[Array | None],
-        conds: Sequence[Array | None],
+        conds: Sequence[Array | tuple[Modulation, Modulation] | None],
         positions: Int[Array, "b t"],
         mask: Bool[Array, "b t s"],
         cache: tuple[Array, Array] | None,
         cache_end: Int[Array, ""] | None,
     ) -> tuple[list[Array | None], tuple[Array, Array]]:
         present = [i for i, x in enumerate(xs) if x is not None]
+        # A stream's cond is one vector for both norms, or this layer's two precomputed modulations.
+        attn_conds = [c[0] if isinstance(c, tuple) else c for c in conds]
+        ffw_conds = [c[1] if isinstance(c, tuple) else c for c in conds]
         qs, ks, vs, gates = [], [], [], {}
         for i in present:
             s, x = self.streams[i], xs[i]
             assert x is not None
-            h, gates[i] = s.attn_norm(x, conds[i])
+            h, gates[i] = s.attn_norm(x, attn_conds[i])
             qs.append(jnp.einsum("btd,ndh->btnh", h, s.q.astype(h.dtype)))
             kv = jnp.einsum("bsd,jkdh->jbskh", h, s.kv.astype(h.dtype))
             ks.append(kv[0])
@@ -148,7 +175,7 @@ class MixtureBlock(eqx.Module):
             a = attn[:, offset : offset + x.shape[1]]
             offset += x.shape[1]
             x = _residual(x, jnp.einsum("btnh,nhd->btd", a, s.o.astype(a.dtype)), gates[i])
-            h, gate = s.ffw_norm(x, conds[i])
+            h, gate = s.ffw_norm(x, ffw_conds[i])
             out[i] = _residual(x, s.mlp(h), gate)
         return out, new_kv
 
@@ -221,10 +248,13 @@ class Mixture(eqx.Module):
         xs: Sequence[Float[Array, "b _ _"] | None],
         positions: Int[Array, "b t"],
         mask: Bool[Array, "b t s"],
-        conds: Sequence[Float[Array, "b _"] | None] | None = None,
+        conds: Sequence[Cond] | None = None,
         cache: KVCache | None = None,
     ) -> tuple[list[Array | None], KVCache]:
         """Run the present streams jointly.
+
+        `conds[i]` conditions stream i's adaptive norms: a vector `[b, c]`, or a `StreamModulation` from
+        `modulations` (the same values, computed ahead).
 
         Returns the per-stream outputs after the final norms and the KV cache: the keys/values of this call
         (no cache given), the same cache unchanged (read-only extension), or the updated buffer (append).
@@ -249,10 +279,16 @@ class Mixture(eqx.Module):
         dynamic, static = eqx.partition(self.blocks, eqx.is_array)
         end = None if cache is None else cache.end
 
+        pre = [(c.attn, c.ffw) if isinstance(c, StreamModulation) else None for c in conds]
+
         def body(carry, layer):
-            params, kv = layer
+            params, kv, mods = layer
             block = eqx.combine(params, static)
-            out, new_kv = block(carry, conds, positions, mask, kv, end)
+            layer_conds = [
+                c if m is None else (Modulation(m[0]), Modulation(m[1]))
+                for c, m in zip(conds, mods, strict=True)
+            ]
+            out, new_kv = block(carry, layer_conds, positions, mask, kv, end)
             return out, new_kv
 
         if self.remat != "none":
@@ -260,9 +296,11 @@ class Mixture(eqx.Module):
         layer_kv = None if cache is None else (cache.k, cache.v)
         # Unrolled (inference on a GPU): one straight-line program, no per-layer loop overhead.
         unroll = self.depth if self.unroll else 1
-        outs, (ks, vs) = jax.lax.scan(body, list(xs), (dynamic, layer_kv), unroll=unroll)
+        outs, (ks, vs) = jax.lax.scan(body, list(xs), (dynamic, layer_kv, pre), unroll=unroll)
+        final_conds = [Modulation(c.final) if isinstance(c, StreamModulation) else c for c in conds]
         outs = [
-            None if x is None else f(x, c)[0] for f, x, c in zip(self.final_norms, outs, conds, strict=True)
+            None if x is None else f(x, c)[0]
+            for f, x, c in zip(self.final_norms, outs, final_conds, strict=True)
         ]
         if cache is None:
             new_cache = KVCache(ks, vs)
@@ -271,3 +309,30 @@ class Mixture(eqx.Module):
         else:
             new_cache = KVCache(ks, vs, cache.end + jnp.int32(t))
         return outs, new_cache
+
+    def modulations(self, conds: Sequence[Array | None]) -> list[StreamModulation | None]:
+        """Every adaptive norm's (scale, shift, gate) for the given conditioning vectors, all layers at once.
+
+        The same values the norms compute from `conds` (the same Dense, the same dtype), as one batched
+        matmul per norm over the stacked layers; pass the result as `conds` to skip the per-layer Dense.
+        """
+        out: list[StreamModulation | None] = []
+        for i, c in enumerate(conds):
+            stream = self.blocks.streams[i]
+            if c is None or not isinstance(stream.attn_norm, AdaRMSNorm):
+                out.append(None)
+                continue
+            final = self.final_norms[i]
+            assert isinstance(stream.ffw_norm, AdaRMSNorm) and isinstance(final, AdaRMSNorm)
+
+            def per_layer(norm: AdaRMSNorm, c=c):
+                return jax.vmap(lambda lin: lin(c))(norm.modulation)
+
+            out.append(
+                StreamModulation(
+                    attn=per_layer(stream.attn_norm),
+                    ffw=per_layer(stream.ffw_norm),
+                    final=final.modulation(c),
+                )
+            )
+        return out

@@ -34,7 +34,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, Shaped
 
 from pi05 import flow
 from pi05.expert import ActionHead, HeadConfig, Suffix
-from pi05.gemma import GemmaConfig, Mixture, Remat
+from pi05.gemma import GemmaConfig, Mixture, Remat, StreamModulation
 from pi05.nn import KVCache, make_attn_mask
 from pi05.nn.attention import AttentionImpl
 from pi05.siglip import Siglip, SiglipConfig
@@ -354,15 +354,19 @@ def expert_velocity(
     start: Int[Array, " b"],
     x_t: Float[Array, "b h a"],
     time: Float[Array, " b"],
+    modulation: StreamModulation | None = None,
 ) -> Float[Array, "b h a"]:
-    """v_t from the expert stream reading a (read-only) prefix KV cache."""
+    """v_t from the expert stream reading a (read-only) prefix KV cache.
+
+    `modulation`: the expert's norm modulations for this `time`, computed ahead (`flow_modulations`);
+    the same values as from `time`, without re-reading the modulation weights.
+    """
     head = _require_expert(model)
     suffix = embed_suffix(model, obs, x_t, time)
     mask, _ = _suffix_attention(visible, suffix)
     positions = start[:, None] + jnp.arange(suffix.tokens.shape[1], dtype=jnp.int32)[None, :]
-    outs, _ = model.llm(
-        _streams(model, None, suffix.tokens), positions, mask, [None, suffix.cond], cache=cache
-    )
+    cond = suffix.cond if modulation is None else modulation
+    outs, _ = model.llm(_streams(model, None, suffix.tokens), positions, mask, [None, cond], cache=cache)
     return head.velocity(present(outs[1]), model.config.action_horizon).astype(jnp.float32)
 
 
@@ -488,6 +492,27 @@ def initial_noise(model: VLA, b: int, key: PRNGKeyArray | None, noise: Array | N
     return noise
 
 
+def flow_modulations(model: VLA, batch: int, num_steps: int) -> StreamModulation | None:
+    """The expert's adaRMS modulations at every Euler time, stacked on a leading step axis (None for π0).
+
+    All steps in one matmul per norm: the modulation weights are read once per sample instead of once
+    per step (they are a quarter of π0.5's expert bytes, and the flow steps are bound by weight reads).
+    """
+    head = _require_expert(model)
+    times = jnp.repeat(flow.euler_times(num_steps), batch)  # step-major: [S * B]
+    cond = head.time_cond(times, model.config.compute_dtype)
+    if cond is None:
+        return None
+    mod = model.llm.modulations([None, cond])[1]
+    assert mod is not None
+    m = mod.final.shape[-1]
+    return StreamModulation(
+        attn=mod.attn.reshape(-1, num_steps, batch, m).swapaxes(0, 1),
+        ffw=mod.ffw.reshape(-1, num_steps, batch, m).swapaxes(0, 1),
+        final=mod.final.reshape(num_steps, batch, m),
+    )
+
+
 def sample_actions(
     model: VLA,
     obs: Observation,
@@ -503,7 +528,8 @@ def sample_actions(
     prefix, _, cache = prefill(model, obs)
     visible, start = prefix.expert_mask, prefix.expert_start
 
-    def velocity(x, t):
-        return expert_velocity(model, obs, cache, visible, start, x, jnp.broadcast_to(t, (b,)))
+    def velocity(x, t, mod=None):
+        return expert_velocity(model, obs, cache, visible, start, x, jnp.broadcast_to(t, (b,)), mod)
 
-    return flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll)
+    mods = flow_modulations(model, b, num_steps)
+    return flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)

@@ -2,7 +2,7 @@
 
 from pi05.nn.attention import KVCache, attend, make_attn_mask
 from pi05.nn.layers import Embedder, GeGLU, LayerNorm, Linear, dense_init
-from pi05.nn.norm import AdaRMSNorm, RMSNorm, rms_normalize
+from pi05.nn.norm import AdaRMSNorm, Modulation, RMSNorm, rms_normalize
 from pi05.nn.rope import apply_rope
 
 __all__ = [
@@ -12,6 +12,7 @@ __all__ = [
     "KVCache",
     "LayerNorm",
     "Linear",
+    "Modulation",
     "RMSNorm",
     "apply_rope",
     "attend",

@@ -39,6 +39,17 @@ class RMSNorm(eqx.Module):
         return (rms_normalize(x) * expand_to(1.0 + self.scale, x.ndim)).astype(x.dtype), None
 
 
+class Modulation(eqx.Module):
+    """An AdaRMSNorm's (scale, shift, gate) computed ahead, `[b, 3d]`.
+
+    The flow time of every Euler step is known before sampling starts, so the modulations of all steps can
+    be computed in one batched matmul instead of re-reading the modulation weights (a quarter of π0.5's
+    expert bytes) at every step. Passing one in place of the conditioning vector skips the Dense.
+    """
+
+    value: Float[Array, "b m"]
+
+
 class AdaRMSNorm(eqx.Module):
     """rms(x)·(1+scale)+shift with (scale, shift, gate) = Dense(cond); the Dense is zero-initialised."""
 
@@ -48,11 +59,19 @@ class AdaRMSNorm(eqx.Module):
         self.modulation = Linear(cond_dim, 3 * dim, key=jr.key(0) if key is None else key, zero=True)
 
     def __call__(
-        self, x: Float[Array, "b t d"], cond: Float[Array, "b c"] | None
+        self, x: Float[Array, "b t d"], cond: Float[Array, "b c"] | Modulation | None
     ) -> tuple[Float[Array, "b t d"], Float[Array, "b 1 d"]]:
         if cond is None:
             raise ValueError("AdaRMSNorm needs a conditioning vector (the flow-time embedding); got None")
-        mod = self.modulation(cond.astype(x.dtype))[:, None, :]
+        if isinstance(cond, Modulation):
+            if cond.value.shape != (x.shape[0], self.modulation.kernel.shape[1]):
+                raise ValueError(
+                    f"Modulation: expected shape {(x.shape[0], self.modulation.kernel.shape[1])}, "
+                    f"got {cond.value.shape}"
+                )
+            mod = cond.value.astype(x.dtype)[:, None, :]
+        else:
+            mod = self.modulation(cond.astype(x.dtype))[:, None, :]
         scale, shift, gate = jnp.split(mod, 3, axis=-1)
         y = rms_normalize(x) * (1.0 + scale.astype(jnp.float32)) + shift.astype(jnp.float32)
         return y.astype(x.dtype), gate

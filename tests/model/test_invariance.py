@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import pi05
-from pi05.vla import embed_prefix, prefill
+from pi05 import flow
+from pi05.vla import embed_prefix, expert_velocity, prefill
 
 from .helpers import actions, observation, small
 
@@ -51,6 +52,26 @@ def test_kv_cached_flow_equals_joint_forward(name):
     cached = loss(pi05.with_config(m, knowledge_insulation=True), obs, a, noise)
     np.testing.assert_allclose(joint["flow"], cached["flow"], atol=1e-5)
     np.testing.assert_allclose(joint["ce"], cached["ce"], atol=1e-5)
+
+
+def test_precomputed_modulations_equal_per_step_conditioning():
+    """`sample_actions` reads the adaRMS modulations of all steps computed ahead; the values must be the
+    ones each step would compute from its time, including a non-zero (trained-like) modulation Dense."""
+    m = small("pi05-dummy")
+    m = jax.tree.map(lambda x: x + 0.05 if eqx.is_inexact_array(x) else x, m)  # move off zero init
+    obs = observation(m)
+    b = obs.batch_size
+    noise = jr.normal(jr.key(9), (b, m.config.action_horizon, m.config.action_dim))
+    prefix, _, cache = prefill(m, obs)
+
+    def per_step(x, t):
+        t = jnp.broadcast_to(t, (b,))
+        return expert_velocity(m, obs, cache, prefix.expert_mask, prefix.expert_start, x, t)
+
+    direct = flow.integrate(per_step, noise, 10)
+    ahead = pi05.sample_actions(m, obs, noise=noise, num_steps=10)
+    assert np.abs(np.asarray(direct)).max() > 0.1
+    np.testing.assert_allclose(ahead, direct, rtol=1e-4, atol=1e-5)  # f32 matmul grouping differs
 
 
 def test_knowledge_insulation_stops_flow_gradient_into_backbone():
