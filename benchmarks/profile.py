@@ -48,13 +48,30 @@ def kind_of(name: str) -> str:
 
 
 def device_events(trace_dir: Path) -> tuple[list[tuple[str, float]], list[str]]:
-    """(kernel name, duration µs) of every event on the device planes' stream lines, and the line names."""
+    """(kernel name, duration µs) of every event on the device planes' stream lines, and the line names.
+
+    On the CPU backend, the XLA ops of the executor threads (their sum can exceed wall time: threads
+    run in parallel)."""
     files = sorted(trace_dir.rglob("*.xplane.pb"))
     if not files:
         raise FileNotFoundError(f"no .xplane.pb under {trace_dir}")
     data = jax.profiler.ProfileData.from_file(str(files[-1]))
     streams, ops, lines = [], [], []
+    on_cpu = not any(plane.name.startswith("/device:") for plane in data.planes)
     for plane in data.planes:
+        if on_cpu and plane.name == "/host:CPU":
+            # CPU backend: XLA's executor threads run the ops (thread-pool bookkeeping events excluded).
+            for line in plane.lines:
+                if line.name.startswith("tf_XLA"):
+                    lines.append(f"{plane.name}:{line.name}")
+                    ops += [
+                        (ev.name, ev.duration_ns / 1e3)
+                        for ev in line.events
+                        if not ev.name.startswith(
+                            ("Threadpool", "SlinkyThreadPool", "ThunkExecutor", "end: ")
+                        )
+                    ]
+            continue
         if not plane.name.startswith("/device:"):
             continue
         for line in plane.lines:
