@@ -35,6 +35,8 @@ import numpy as np
 import tokenizers
 from jaxtyping import Bool, Float, Int
 
+from pi05._fast_bpe import CachedBpe, _ranges
+
 __all__ = [
     "FastDecodeError",
     "FastEncodeError",
@@ -163,6 +165,7 @@ class FastTokenizer:
         min_token: int,
         time_horizon: int | None = None,
         action_dim: int | None = None,
+        cache: bool = True,
     ):
         if not scale > 0:
             raise ValueError(f"FastTokenizer.scale must be > 0, got {scale}")
@@ -173,6 +176,8 @@ class FastTokenizer:
         self.time_horizon = time_horizon
         self.action_dim = action_dim
         self._build_tables()
+        # Piece cache over the tokenizer's own BPE (pi05/_fast_bpe.py says why the ids are exact).
+        self.bpe_cache = CachedBpe(bpe, zero=-self.min_token, max_code=self.max_value) if cache else None
 
     # ---- tables derived from the vocabulary ---------------------------------------------------------
 
@@ -200,6 +205,18 @@ class FastTokenizer:
         known = np.where(table >= 0, byte_known[np.clip(table, 0, 255)], True).all(axis=1)
         known[0xD800:0xE000] = False  # surrogates have no UTF-8 encoding
         self.representable = known
+        # id -> code points, for ids whose bytes are whole UTF-8 of representable code points.
+        id_cps: list[list[int]] = []
+        for p in pieces:
+            try:
+                c = [ord(ch) for ch in p.decode("utf-8")]
+            except UnicodeDecodeError:
+                c = None
+            id_cps.append(c if c is not None and all(x < _MAX_CODEPOINT and known[x] for x in c) else [])
+        self._id_whole = np.array([bool(c) or not p for c, p in zip(id_cps, pieces, strict=True)], bool)
+        self._cp_len = np.array([len(c) for c in id_cps], np.int64)
+        self._cp_off = np.concatenate([[0], np.cumsum(self._cp_len)[:-1]]).astype(np.int64)
+        self._cp = np.array([x for c in id_cps for x in c], np.int64)
         self.max_value = int(np.flatnonzero(known).max()) if known.any() else -1
         # Nearest representable value for clipping (ties go down).
         idx = np.flatnonzero(known)
@@ -212,6 +229,8 @@ class FastTokenizer:
             self._nearest = np.where(cps < idx[0], idx[0], self._nearest)
 
     def _bpe_encode(self, v: np.ndarray) -> list[list[int]]:
+        if self.bpe_cache is not None:
+            return self.bpe_cache.encode(v)
         n = v.shape[1]
         # One UTF-32 decode for the whole batch, then fixed-width slices: every value is one character.
         text = np.ascontiguousarray(v, dtype="<u4").tobytes().decode("utf-32-le")
@@ -308,24 +327,26 @@ class FastTokenizer:
         ids_ok = np.ones(b, bool)
         ids_ok[row_of[~in_vocab]] = False
         safe = np.where(in_vocab, flat, 0)
-        nbytes = np.where(in_vocab, self._id_nbytes[safe], 0)
-        # Gather every id's bytes for the whole batch at once.
-        total = int(nbytes.sum())
-        starts = self._id_offset[safe] - (np.cumsum(nbytes) - nbytes)
-        buf = self._id_bytes[np.repeat(starts, nbytes) + np.arange(total)].tobytes()
-        row_bytes = np.zeros(b + 1, np.int64)
-        np.add.at(row_bytes, row_of + 1, nbytes)
-        row_bytes = np.cumsum(row_bytes)
-
         n = t * d
         values = np.zeros((b, n), dtype=np.int64)
-        reasons: dict[int, str] = {}
-        for i in range(b):
-            if not ids_ok[i]:
-                reasons[i] = f"ids outside the vocabulary [0, {self.num_ids})"
-                continue
+        reasons: dict[int, str] = {
+            int(i): f"ids outside the vocabulary [0, {self.num_ids})" for i in np.flatnonzero(~ids_ok)
+        }
+        # Rows of ids that are each whole UTF-8 of representable code points (nearly all) come
+        # straight from the id -> code points table; the others go through their bytes.
+        whole = self._id_whole[safe] & in_vocab
+        simple = ids_ok & (np.bincount(row_of[~whole], minlength=b) == 0)
+        count = np.bincount(row_of, weights=self._cp_len[safe] * in_vocab, minlength=b).astype(np.int64)
+        good = simple & (count == n)
+        for i in np.flatnonzero(simple & ~good):
+            reasons[int(i)] = f"{count[i]} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
+        sel = safe[good[row_of]]
+        values[good] = self._cp[_ranges(self._cp_off[sel], self._cp_len[sel])].reshape(-1, n)
+        for i in np.flatnonzero(ids_ok & ~simple).tolist():
+            ids = rows[i]
+            raw = self._id_bytes[_ranges(self._id_offset[ids], self._id_nbytes[ids])].tobytes()
             try:
-                s = buf[row_bytes[i] : row_bytes[i + 1]].decode("utf-8")
+                s = raw.decode("utf-8")
             except UnicodeDecodeError:
                 reasons[i] = "bytes are not valid UTF-8"
                 continue
@@ -333,9 +354,8 @@ class FastTokenizer:
                 reasons[i] = f"{len(s)} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
                 continue
             values[i] = np.frombuffer(s.encode("utf-32-le"), dtype="<u4")
-        rep = self._representable(values).all(axis=1)
-        for i in np.flatnonzero(~rep):
-            reasons.setdefault(int(i), "coefficient outside the representable range")
+            if not self._representable(values[i]).all():
+                reasons[i] = "coefficient outside the representable range"
         valid = np.ones(b, bool)
         valid[list(reasons)] = False
         if strict and reasons:

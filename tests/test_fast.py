@@ -255,3 +255,87 @@ def test_token_map_openpi_convention():
         fast.FastTokenMap(vocab_size=1024, fast_vocab_size=1000, num_skip=128)
     with pytest.raises(ValueError, match="FAST ids"):
         fast.FastTokenMap(vocab_size=1024, fast_vocab_size=256, num_skip=0).to_lm([256])
+
+
+# ---- the piece cache over tokenizers' BPE (pi05/_fast_bpe.py) --------------------------------------
+
+
+def _plain_ids(tok, codes):
+    return [tok.bpe.encode(np.asarray(r, "<u4").tobytes().decode("utf-32-le")).ids for r in codes]
+
+
+@st.composite
+def _code_rows(draw, alphabet, zero, n_rows=3, length=160):
+    """Rows of codes from the alphabet with long zero runs mixed in, as smooth chunks have."""
+    rows = []
+    for _ in range(n_rows):
+        row: list[int] = []
+        while len(row) < length:
+            if draw(st.booleans()):
+                row += [zero] * draw(st.integers(1, 40))
+            else:
+                row += draw(st.lists(st.sampled_from(alphabet), min_size=1, max_size=6))
+        rows.append(row[:length])
+    return np.array(rows, np.int64)
+
+
+@pytest.fixture(scope="module")
+def long_fitted():
+    """Long smooth chunks, so that the codes end in long zero runs (the case the cache is for)."""
+    return fast.fit(smooth_chunks(np.random.default_rng(2), 300, 40, 4), vocab_size=600, scale=10)
+
+
+def test_cache_is_exact_and_stable(long_fitted):
+    tok = long_fitted
+    assert tok.bpe_cache is not None and tok.bpe_cache.reason is None
+    plain = fast.FastTokenizer(tok.bpe, scale=10, vocab_size=600, min_token=tok.min_token, cache=False)
+    x = smooth_chunks(np.random.default_rng(3), 200, 40, 4)
+    x = x[tok.representable_mask(x)]
+    want = plain.encode(x)
+    assert tok.encode(x) == want  # cold
+    assert tok.bpe_cache.num_entries > 0
+    assert tok.encode(x) == want  # warm, same data
+    assert tok.encode(x[::-1]) == want[::-1]  # warm, other order
+    assert tok.encode(x[:7]) == want[:7]
+    tok.bpe_cache.clear()
+    assert tok.encode(x[5:9]) == want[5:9]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_cache_matches_tokenizers_on_any_codes(long_fitted, data):
+    """Any representable codes (spaces, apostrophes, control characters and digits included)."""
+    tok = long_fitted
+    alphabet = np.flatnonzero(tok.representable[: tok.max_value + 1]).tolist()
+    codes = data.draw(_code_rows(alphabet, -tok.min_token))
+    assert tok.bpe_cache.encode(codes) == _plain_ids(tok, codes)
+
+
+@needs_oracle
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_cache_matches_tokenizers_on_oracle_codes(oracle, data):
+    """The oracle's zero coefficient is the letter F: letter-class cuts, contractions ('s, 'll)."""
+    tok = oracle[0]
+    alphabet = np.flatnonzero(tok.representable[: tok.max_value + 1]).tolist()
+    contractions = [[39, ord(c)] for c in "stmd"] + [[39, ord(a), ord(b)] for a, b in ("re", "ve", "ll")]
+    codes = data.draw(_code_rows(alphabet, -tok.min_token))
+    extra = data.draw(st.lists(st.sampled_from(contractions), max_size=6))
+    for i, c in enumerate(extra):  # drop contractions into the rows
+        pos = (37 * i) % (codes.shape[1] - 3)
+        codes[i % len(codes), pos : pos + len(c)] = c
+    assert tok.bpe_cache.encode(codes) == _plain_ids(tok, codes)
+
+
+def test_cache_falls_back_when_preconditions_fail(fitted):
+    cfg = json.loads(fitted.bpe.to_str())
+    cfg["pre_tokenizer"]["add_prefix_space"] = True  # every piece would get its own prefix space
+    bpe = tokenizers.Tokenizer.from_str(json.dumps(cfg))
+    tok = fast.FastTokenizer(
+        bpe, scale=10, vocab_size=400, min_token=fitted.min_token, time_horizon=10, action_dim=3
+    )
+    assert "add_prefix_space" in tok.bpe_cache.reason
+    x = smooth_chunks(np.random.default_rng(4), 20, 10, 3)
+    x = x[tok.representable_mask(x)]
+    codes = tok.quantize(x).reshape(len(x), -1) - tok.min_token
+    assert tok.encode(x) == [bpe.encode(s).ids for s in ("".join(map(chr, r)) for r in codes)]

@@ -1,0 +1,358 @@
+"""Exact, cached byte-pair encoding of FAST code strings through Hugging Face `tokenizers`.
+
+Why: BPE inside `tokenizers` dominates FAST encoding. Smooth chunks are mostly runs of the zero
+coefficient, and the ByteLevel pre-tokenizer leaves them as one long word (~1400 of the 1600 codes
+of a 50 x 32 chunk), which BPE rebuilds merge by merge for every chunk. The same short pieces recur
+across chunks, so we cut each code string into pieces, BPE-encode each distinct piece once with the
+tokenizer itself, and reuse its ids. Every id still comes from `tokenizers`; nothing here merges.
+
+Why the concatenated ids are the tokenizer's ids for the whole string:
+- Word cuts: where the GPT-2 regex of the ByteLevel pre-tokenizer must start a new word, i.e. the
+  regex class (letter, number, other) changes between two non-space characters and the left one is
+  not an apostrophe (which can open a contraction). BPE never crosses words.
+- Zero cuts: inside a run of the zero coefficient's class, just before a run of zero coefficients
+  (and two characters of that class before it, so no contraction is split). These split a word, and
+  are kept only if no merge would cross them. `tokenizers` applies merges lowest rank first,
+  leftmost on ties, and a merge ranks after the merges that built its parts (checked). So, until a
+  merge crosses the cut, each side evolves as it does alone, and its edge symbol runs through the
+  spine of the final edge token's merge tree (right spine on the left, left spine on the right). A
+  crossing merge (x, y) of rank m fires iff both are current when m pops: m < rank of x's successor
+  and m <= rank of y's successor (x is left of the crossing pair, so ties go to x's own merge first
+  and to the crossing pair before y's). `_compatible` checks every spine pair; a cut that fails is
+  removed and its row encoded again.
+- Both cut kinds split the string where the pre-tokenizer gives each piece the same words as the
+  whole string (greedy class runs; no lookahead crosses them).
+The preconditions (plain BPE, ByteLevel pre-tokenizer with the regex and without a prefix space, no
+normaliser or added tokens, one merge per token, ranks after their parts) are checked from the
+tokenizer's JSON; if one fails, `reason` says which and every string goes to `tokenizers` whole.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import tokenizers
+
+_APOSTROPHE = ord("'")
+_NO_RANK = np.iinfo(np.int64).max
+# Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
+_MAX_ENTRIES = 1 << 21
+_MAX_COMPAT_IDS = 4096
+_MIN_ZERO_RUN = 8
+
+
+def _unsupported(cfg: dict) -> str | None:
+    model = cfg.get("model") or {}
+    if model.get("type") != "BPE":
+        return f"model type {model.get('type')!r} is not BPE"
+    for key, want in (
+        ("dropout", None),
+        ("continuing_subword_prefix", None),
+        ("end_of_word_suffix", None),
+        ("ignore_merges", False),
+        ("byte_fallback", False),
+    ):
+        if model.get(key, want) not in (want, ""):
+            return f"model.{key} is {model.get(key)!r}, need {want!r}"
+    if cfg.get("normalizer") is not None:
+        return "the tokenizer has a normalizer"
+    pre = cfg.get("pre_tokenizer") or {}
+    if (pre.get("type"), pre.get("add_prefix_space"), pre.get("use_regex", True)) != (
+        "ByteLevel",
+        False,
+        True,
+    ):
+        return f"pre_tokenizer {pre} is not ByteLevel(add_prefix_space=False, use_regex=True)"
+    if cfg.get("added_tokens"):
+        return "the tokenizer has added tokens"
+    return None
+
+
+class CachedBpe:
+    """`encode(codes [B, N]) -> B id lists`, equal to `bpe.encode_batch` on the code strings."""
+
+    def __init__(self, bpe: tokenizers.Tokenizer, *, zero: int, max_code: int):
+        self.bpe = bpe
+        self.zero = int(zero)
+        self.max_code = int(max_code)
+        cfg = json.loads(bpe.to_str())
+        self.reason = _unsupported(cfg)
+        if self.reason is None:
+            self.reason = self._build_merges(cfg["model"])
+        self._classes: np.ndarray | None = None
+        self.clear()
+
+    def _build_merges(self, model: dict) -> str | None:
+        vocab: dict[str, int] = model["vocab"]
+        n = max(vocab.values()) + 1 if vocab else 0
+        creator_l = np.full(n, -1, np.int64)
+        creator_r = np.full(n, -1, np.int64)
+        rank_of = np.full(n, -1, np.int64)
+        pair_rank: dict[tuple[int, int], int] = {}
+        partners: dict[int, dict[int, int]] = {}
+        for rank, m in enumerate(model["merges"]):
+            a, b = m.split(" ", 1) if isinstance(m, str) else m
+            ia, ib, ic = vocab.get(a), vocab.get(b), vocab.get(a + b)
+            if ia is None or ib is None or ic is None:
+                return f"merge {rank} ({a!r}, {b!r}) refers to tokens outside the vocabulary"
+            if creator_l[ic] >= 0 or (ia, ib) in pair_rank:
+                return f"token {a + b!r} has more than one merge"
+            if rank <= rank_of[ia] or rank <= rank_of[ib]:
+                return f"merge {rank} ({a!r}, {b!r}) ranks before a merge that built its parts"
+            creator_l[ic], creator_r[ic], rank_of[ic] = ia, ib, rank
+            pair_rank[(ia, ib)] = rank
+            partners.setdefault(ia, {})[ib] = rank
+        self.num_ids = n
+        self._creator_l, self._creator_r, self._rank_of = creator_l, creator_r, rank_of
+        self._partners = partners
+        return None
+
+    def clear(self) -> None:
+        """Forget every cached piece (ids are unaffected; only speed is)."""
+        self._keys = np.zeros(0, np.uint64)  # sorted packed keys of short pieces
+        self._key_entry = np.zeros(0, np.int64)
+        self._str_entry: dict[str, int] = {}  # pieces too long to pack
+        self._tok = np.zeros(0, np.int32)
+        self._e_off = np.zeros(0, np.int64)
+        self._e_len = np.zeros(0, np.int64)
+        self._e_first = np.zeros(0, np.int64)
+        self._e_last = np.zeros(0, np.int64)
+        n = getattr(self, "num_ids", 0)
+        self._compat = np.zeros(n * n if n <= _MAX_COMPAT_IDS else 0, np.int8)  # 0 ?, 1 ok, 2 crosses
+
+    @property
+    def num_entries(self) -> int:
+        return int(self._e_len.size)
+
+    # ---- the pre-tokenizer's character classes --------------------------------------------------
+
+    def classes(self) -> np.ndarray:
+        """Regex class of each code (1 letter, 2 number, 3 other, 0 space / none), probed through the
+        tokenizer's own pre-tokenizer: `r + c + r` is one word iff c is in r's class."""
+        if self._classes is None:
+            pre = self.bpe.pre_tokenizer.pre_tokenize_str
+            cls = np.zeros(self.max_code + 1, np.uint8)
+            for u in range(self.max_code + 1):
+                if 0xD800 <= u < 0xE000:
+                    continue
+                c = chr(u)
+                for k, r in ((1, "a"), (2, "1"), (3, "=")):
+                    if len(pre(r + c + r)) == 1:
+                        cls[u] = k
+                        break
+            self._classes = cls
+        return self._classes
+
+    def _cuts(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = v.shape[1]
+        cls = self.classes()[v]
+        left, cl, cr = v[:, :-1], cls[:, :-1], cls[:, 1:]
+        cut = np.zeros(v.shape, bool)
+        cut[:, 0] = True
+        cut[:, 1:] = (cl != cr) & (cl != 0) & (cr != 0) & (left != _APOSTROPHE)
+        check = np.zeros(v.shape, bool)
+        zc = int(self.classes()[self.zero]) if self.zero <= self.max_code else 0
+        if zc and self.zero != _APOSTROPHE and self._compat.size:
+            is_zero = v == self.zero
+            check[:, 2:] = is_zero[:, 2:] & ~is_zero[:, 1:-1] & (cl[:, 1:] == zc) & (cls[:, :-2] == zc)
+            # Only before long zero runs: BPE merges short runs with their neighbours (measured: a cut
+            # before a run of 1 to 3 zeros crosses a merge 40-60% of the time, of 8 or more < 10%).
+            run = _MIN_ZERO_RUN
+            if n > run:
+                zsum = np.cumsum(is_zero, axis=1, dtype=np.int32)
+                long_run = np.zeros(v.shape, bool)
+                long_run[:, 1 : n - run + 1] = (zsum[:, run:] - zsum[:, :-run]) == run
+                check &= long_run
+            else:
+                check[:] = False
+            cut |= check
+        return cut, check
+
+    # ---- encode ---------------------------------------------------------------------------------
+
+    def encode(self, v: np.ndarray) -> list[list[int]]:
+        b, n = v.shape
+        if self.reason is not None or n < 2:
+            return self._encode_strings([_text(r) for r in v])
+        if self.num_entries > _MAX_ENTRIES:
+            self.clear()
+        v = np.ascontiguousarray(v, dtype=np.int32)
+        cut, check = self._cuts(v)
+        rows = np.arange(b)
+        out: list[list[int]] = [[] for _ in range(b)]
+        while rows.size:
+            tok, counts, bad = self._encode_rows(v[rows], cut[rows], check[rows])
+            flat = tok.tolist()
+            ends = np.cumsum(counts).tolist()
+            redo = np.unique(bad // n)
+            redo_set = set(redo.tolist())
+            start = 0
+            for i, (r, e) in enumerate(zip(rows.tolist(), ends, strict=True)):
+                if i not in redo_set:
+                    out[r] = flat[start:e]
+                start = e
+            # A crossing cut goes; the row is encoded again without it (at worst as one string).
+            sub_cut, sub_check = cut[rows], check[rows]
+            sub_cut.reshape(-1)[bad] = False
+            sub_check.reshape(-1)[bad] = False
+            cut[rows], check[rows] = sub_cut, sub_check
+            rows = rows[redo]
+        return out
+
+    def _encode_rows(self, v: np.ndarray, cut: np.ndarray, check: np.ndarray):
+        b, n = v.shape
+        flat = v.reshape(-1)
+        starts = np.flatnonzero(cut.reshape(-1))
+        lens = np.diff(starts, append=flat.size)
+        entry = self._lookup(flat, starts, lens, n)
+        k = np.flatnonzero(check.reshape(-1)[starts])
+        bad = starts[k[~self._compatible(self._e_last[entry[k - 1]], self._e_first[entry[k]])]]
+        tl = self._e_len[entry]
+        tok = self._tok[_ranges(self._e_off[entry], tl)]
+        counts = np.bincount(starts // n, weights=tl, minlength=b).astype(np.int64)
+        return tok, counts, bad
+
+    def _lookup(self, flat: np.ndarray, starts: np.ndarray, lens: np.ndarray, n: int) -> np.ndarray:
+        bits = max(1, (self.max_code + 1).bit_length())
+        k_short = 63 // bits
+        keys = np.zeros(starts.size, np.uint64)
+        packable = lens <= k_short
+        # Long pieces are mostly a zero run and a short rest: key (run length, packed rest).
+        long_idx = np.flatnonzero(~packable)
+        rest_start = starts.copy()
+        rest_len = lens.copy()
+        k_rest = 0
+        if long_idx.size:
+            nonzero = np.append(np.flatnonzero(flat != self.zero), flat.size)
+            ls = starts[long_idx]
+            first_nz = nonzero[np.searchsorted(nonzero, ls)]
+            lead = np.minimum(first_nz - ls, lens[long_idx])
+            lead_bits = int(n).bit_length()
+            k_rest = max(0, (63 - lead_bits) // bits)
+            fits = (lens[long_idx] - lead) <= k_rest
+            packable[long_idx[fits]] = True
+            rest_start[long_idx] += lead
+            rest_len[long_idx] -= lead
+            keys[long_idx[fits]] = (np.uint64(1) << np.uint64(63)) | (
+                lead[fits].astype(np.uint64) << np.uint64(bits * k_rest)
+            )
+        sel = np.flatnonzero(packable)
+        j = 0
+        while sel.size:
+            sel = sel[rest_len[sel] > j]
+            if not sel.size:
+                break
+            code = flat[rest_start[sel] + j].astype(np.uint64) + np.uint64(1)
+            keys[sel] |= code << np.uint64(bits * j)
+            j += 1
+        entry = np.full(starts.size, -1, np.int64)
+        pk = np.flatnonzero(packable)
+        entry[pk] = self._lookup_keys(keys[pk], flat, starts[pk], lens[pk])
+        strs = np.flatnonzero(~packable)
+        if strs.size:
+            entry[strs] = self._lookup_strings(flat, starts[strs], lens[strs])
+        return entry
+
+    def _lookup_keys(self, keys, flat, starts, lens) -> np.ndarray:
+        entry = np.full(keys.size, -1, np.int64)
+        if self._keys.size:
+            pos = np.minimum(np.searchsorted(self._keys, keys), self._keys.size - 1)
+            hit = self._keys[pos] == keys
+            entry[hit] = self._key_entry[pos[hit]]
+        else:
+            hit = np.zeros(keys.size, bool)
+        miss = np.flatnonzero(~hit)
+        if miss.size:
+            ukeys, first, inv = np.unique(keys[miss], return_index=True, return_inverse=True)
+            strings = [
+                _text(flat[s : s + n]) for s, n in zip(starts[miss[first]], lens[miss[first]], strict=True)
+            ]
+            new = self._add(strings)
+            entry[miss] = new[inv.reshape(-1)]
+            keys_all = np.concatenate([self._keys, ukeys])
+            order = np.argsort(keys_all, kind="stable")
+            self._keys = keys_all[order]
+            self._key_entry = np.concatenate([self._key_entry, new])[order]
+        return entry
+
+    def _lookup_strings(self, flat, starts, lens) -> np.ndarray:
+        strings = [_text(flat[s : s + n]) for s, n in zip(starts.tolist(), lens.tolist(), strict=True)]
+        out = np.array([self._str_entry.get(s, -1) for s in strings], np.int64)
+        miss = np.flatnonzero(out < 0)
+        if miss.size:
+            todo = list(dict.fromkeys(strings[i] for i in miss))
+            for s, e in zip(todo, self._add(todo).tolist(), strict=True):
+                self._str_entry[s] = e
+            out[miss] = [self._str_entry[strings[i]] for i in miss]
+        return out
+
+    def _add(self, strings: list[str]) -> np.ndarray:
+        ids = self._encode_strings(strings)
+        lens = np.array([len(i) for i in ids], np.int64)
+        if (lens == 0).any():
+            raise RuntimeError(
+                "tokenizers returned no ids for a non-empty piece; codes must be representable"
+            )
+        new = np.arange(self.num_entries, self.num_entries + len(strings))
+        flat = np.fromiter((t for i in ids for t in i), np.int32, int(lens.sum()))
+        off = self._tok.size + np.concatenate([[0], np.cumsum(lens)[:-1]])
+        self._tok = np.concatenate([self._tok, flat])
+        self._e_off = np.concatenate([self._e_off, off])
+        self._e_len = np.concatenate([self._e_len, lens])
+        self._e_first = np.concatenate([self._e_first, flat[off - off[0]]])
+        self._e_last = np.concatenate([self._e_last, flat[off - off[0] + lens - 1]])
+        return new
+
+    def _encode_strings(self, strings: list[str]) -> list[list[int]]:
+        encode_batch = getattr(self.bpe, "encode_batch_fast", self.bpe.encode_batch)
+        return [e.ids for e in encode_batch(strings)]
+
+    # ---- may a merge cross the cut between a piece ending in token a and one starting with b? ----
+
+    def _compatible(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        if not a.size:
+            return np.ones(0, bool)
+        code = a * self.num_ids + b
+        state = self._compat[code]
+        unknown = np.unique(code[state == 0])
+        for c in unknown.tolist():
+            self._compat[c] = 1 if self._no_crossing(*divmod(c, self.num_ids)) else 2
+        return self._compat[code] == 1
+
+    def _spine(self, t: int, child: np.ndarray) -> dict[int, int]:
+        """Tokens the edge symbol was on the way to `t`, each with the rank of the merge that ended it."""
+        out = {t: int(_NO_RANK)}
+        while child[t] >= 0:
+            t, rank = int(child[t]), int(self._rank_of[t])
+            out[t] = rank
+        return out
+
+    def _no_crossing(self, a: int, b: int) -> bool:
+        ys = self._spine(b, self._creator_l)
+        for x, rx in self._spine(a, self._creator_r).items():
+            partners = self._partners.get(x)
+            if not partners:
+                continue
+            pairs = (
+                ((y, partners[y]) for y in ys if y in partners)
+                if len(ys) < len(partners)
+                else ((y, m) for y, m in partners.items() if y in ys)
+            )
+            for y, m in pairs:
+                if m < rx and m <= ys[y]:
+                    return False
+        return True
+
+
+def _text(codes: np.ndarray) -> str:
+    return np.ascontiguousarray(codes, dtype="<u4").tobytes().decode("utf-32-le")
+
+
+def _ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+    """Concatenation of `arange(s, s + n)` for each (s, n), without a Python loop."""
+    total = int(lens.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    shift = starts - (np.cumsum(lens) - lens)
+    return np.repeat(shift, lens) + np.arange(total)
