@@ -4,12 +4,17 @@
 under `<purelib>/cmeel.prefix/share/example-robot-data/robots/`, with URDFs that reference meshes as
 `package://example-robot-data/robots/...`. We find that directory ourselves and resolve `package://`
 URIs against it (plus any `RobotSpec.package_dirs`). Nothing here downloads.
+
+`PI05_ROBOT_DATA=/dir` overrides the lookup: `/dir` takes the place of `.../share/example-robot-data`
+(it must hold `robots/`). A machine without the package uses this with a folder packed by
+`scripts/pack_sim_assets.py` (the URDFs the simulator needs).
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import re
 import site
 import sys
@@ -20,12 +25,22 @@ from pathlib import Path
 from embodiments.spec import RobotSpec
 
 _ERD = "example-robot-data"
+ENV_OVERRIDE = "PI05_ROBOT_DATA"
 _PACKAGE_RE = re.compile(r"package://([^/\s\"']+)/")
 
 
 @functools.cache
 def example_robot_data_dir() -> Path:
-    """`.../cmeel.prefix/share/example-robot-data` of the installed example-robot-data package."""
+    """`.../cmeel.prefix/share/example-robot-data` of the installed example-robot-data package, or
+    `$PI05_ROBOT_DATA` where that is set."""
+    override = os.environ.get(ENV_OVERRIDE)
+    if override:
+        cand = Path(override).expanduser().resolve()
+        if not (cand / "robots").is_dir():
+            raise FileNotFoundError(
+                f"{ENV_OVERRIDE}={override!r}: expected a directory holding robots/, got {cand}"
+            )
+        return cand
     roots = [sysconfig.get_path("purelib"), sysconfig.get_path("platlib"), *site.getsitepackages(), *sys.path]
     for root in roots:
         cand = Path(root) / "cmeel.prefix" / "share" / _ERD

@@ -12,17 +12,34 @@ Notable features / deviations:
 - TIAGo's hand is replaced by a two-finger parallel gripper of boxes (the URDF hand has 36 joints),
   and its differential-drive base by planar x, y, yaw joints driven by velocity servos (holonomic).
 - Each robot has a site `grasp` at the fingertip centre whose +z is the approach direction.
+
+Agreement with the embodiment registry (`embodiments.get(name)`, tested in tests/sim/test_registry.py):
+arm joints, torso joint, base presence and speed limits, the control rate and the cameras' slots
+and mount frames are read from the record. The physics timestep is the largest one <= 10 ms that
+divides the control period (Panda 15 Hz: 7 substeps of 1/105 s; TIAGo 20 Hz: 5 of 10 ms).
+The sim's vector order differs from the registry's robot vector: the sim (and the experts, demos
+and recipes built on it) uses `[base vx, vy, yaw rate][torso][arm joints][gripper]`, the registry
+`[arm joints][gripper][torso][base]`; `registry_order(robot)` is the permutation between them.
+The sim's gripper dim is a command in [0, 1] (1 = closed), the registry's the finger joint position.
+Known deviations (documented, asserted by the test): TIAGo's parallel gripper stands in for the
+record's Hey5 hand (`hand_mrl_joint`), and TIAGo has a wrist camera (`left_wrist_0_rgb` on the
+gripper) that its record does not declare.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import pathlib
 import xml.etree.ElementTree as ET
 
 import mujoco
 import numpy as np
+
+from embodiments.registry import get as record
+
+MAX_TIMESTEP = 0.01  # physics step bound (s); the step actually used divides the control period
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -43,14 +60,30 @@ class SimRobot:
     kp: float = 400.0
     damping: float = 40.0
     armature: float = 0.1
-    base_camera: str  # name of the fixed / head camera
+    base_camera: str  # name (= model image slot) of the fixed / head camera
     wrist_camera: str
+    base_camera_mount: str | None  # body the base camera is on; None: fixed in the world
+    wrist_camera_mount: str
+    control_hz: float
+    max_linear: float = 0.0  # base speed limits (m/s, rad/s) of a holonomic base
+    max_angular: float = 0.0
     prune_bodies: tuple[str, ...] = ()
 
     def __post_init__(self):
         n = len(self.arm_joints) + (self.torso_joint is not None)
         if len(self.home) != n:
             raise ValueError(f"SimRobot {self.name}: home has {len(self.home)} values, expected {n}")
+        if not self.control_hz > 0:
+            raise ValueError(f"SimRobot {self.name}: control_hz must be > 0, got {self.control_hz}")
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step."""
+        return math.ceil(1.0 / (self.control_hz * MAX_TIMESTEP) - 1e-9)
+
+    @property
+    def timestep(self) -> float:
+        return 1.0 / (self.control_hz * self.substeps)
 
     @property
     def action_dim(self) -> int:
@@ -72,33 +105,80 @@ def urdf_path(relative: str) -> pathlib.Path:
     return p
 
 
-PANDA = SimRobot(
-    name="panda",
+def _from_record(name: str, *, gripper_joints: tuple[str, ...] | None = None, **sim) -> SimRobot:
+    """A SimRobot whose joints, rate, base limits and cameras come from the registry record."""
+    rec = record(name)
+    if len(rec.arms) != 1:
+        raise ValueError(f"SimRobot {name}: the sim builds single-arm robots, the record has {len(rec.arms)}")
+    (arm,) = rec.arms
+    base_cam, wrist_cam = rec.camera_for("base_0_rgb"), rec.camera_for("left_wrist_0_rgb")
+    if base_cam is None:
+        raise ValueError(f"SimRobot {name}: the record has no camera for slot base_0_rgb")
+    if wrist_cam is not None:
+        sim.setdefault("wrist_camera_mount", wrist_cam.frame)
+    if gripper_joints is None:  # the record's gripper joint and its (URDF-mimic) partner
+        gripper_joints = (arm.gripper, *sim.pop("partner_fingers"))
+    return SimRobot(
+        name=name,
+        arm_joints=arm.joints,
+        gripper_joints=gripper_joints,
+        torso_joint=rec.torso[0] if rec.torso else None,
+        holonomic_base=rec.base is not None,
+        max_linear=rec.base.max_linear if rec.base else 0.0,
+        max_angular=rec.base.max_angular if rec.base else 0.0,
+        control_hz=rec.control_rate_hz,
+        base_camera=base_cam.slot,
+        base_camera_mount=base_cam.frame,
+        wrist_camera="left_wrist_0_rgb",
+        **sim,
+    )
+
+
+def vector_names(robot: SimRobot) -> tuple[str, ...]:
+    """Labels of the sim's action / state dims in the registry's naming (`embodiments.Robot.names`);
+    the gripper dim carries the record's gripper joint (TIAGo: the hand the sim gripper stands in for)."""
+    arm = record(robot.name).arms[0]
+    out = ["base/vx", "base/vy", "base/yaw_rate"] if robot.holonomic_base else []
+    out += [f"torso/{robot.torso_joint}"] if robot.torso_joint else []
+    out += [f"{arm.name}_arm/{j}" for j in robot.arm_joints]
+    out.append(f"{arm.name}_gripper/{arm.gripper}")
+    return tuple(out)
+
+
+def registry_order(robot: SimRobot) -> np.ndarray:
+    """Indices `p` with `registry_vector = sim_vector[..., p]` (and `sim = registry[..., argsort(p)]`)."""
+    names = vector_names(robot)
+
+    def rank(i: int) -> tuple[int, int]:
+        group = names[i].split("/")[0]  # "base", "torso", "<arm>_arm", "<arm>_gripper"
+        kind = group if group in ("base", "torso") else group.rsplit("_", 1)[1]
+        return {"arm": 0, "gripper": 1, "torso": 2, "base": 3}[kind], i
+
+    return np.array(sorted(range(len(names)), key=rank), np.int32)
+
+
+PANDA = _from_record(
+    "panda",
     urdf="panda_description/urdf/panda.urdf",
-    arm_joints=tuple(f"panda_joint{i}" for i in range(1, 8)),
-    gripper_joints=("panda_finger_joint1", "panda_finger_joint2"),
+    partner_fingers=("panda_finger_joint2",),
     gripper_open=0.04,
     root_body="panda_link0",
     home=(0.0, -0.4, 0.0, -2.2, 0.0, 1.8, 0.785),
     capsule_radius=0.04,
-    base_camera="base_0_rgb",
-    wrist_camera="left_wrist_0_rgb",
 )
 
-TIAGO = SimRobot(
-    name="tiago",
+TIAGO = _from_record(
+    "tiago",
+    # The record's tiago.urdf carries the 36-joint Hey5 hand; the sim uses the hand-less variant
+    # with its own parallel gripper (same arm, torso and head chain).
     urdf="tiago_description/robots/tiago_no_hand.urdf",
-    arm_joints=tuple(f"arm_{i}_joint" for i in range(1, 8)),
     gripper_joints=("gripper_left_finger_joint", "gripper_right_finger_joint"),
     gripper_open=0.04,
-    torso_joint="torso_lift_joint",
     fixed_joints=(("head_1_joint", 0.0), ("head_2_joint", -0.75)),
-    holonomic_base=True,
     root_body="base_footprint",
     home=(0.15, 0.2, -1.34, -0.2, 1.94, -1.57, 1.37, 0.0),
     capsule_radius=0.045,
-    base_camera="base_0_rgb",
-    wrist_camera="left_wrist_0_rgb",
+    wrist_camera_mount="gripper_link",  # not in the record (TIAGo has no wrist camera)
     prune_bodies=(
         "base_antenna_left_link",
         "base_antenna_right_link",
@@ -173,7 +253,8 @@ def _add_tiago_gripper(spec: mujoco.MjSpec, robot: SimRobot) -> None:
         )
     s = np.sqrt(0.5)
     palm.add_site(name="grasp", pos=[0.11, 0, 0], quat=[s, 0, s, 0])  # site z = tool x
-    palm.add_camera(name=robot.wrist_camera, pos=[-0.02, 0, 0.08], quat=[0.5, -0.5, 0.5, -0.5], fovy=70)
+    mount = spec.body(robot.wrist_camera_mount)
+    mount.add_camera(name=robot.wrist_camera, pos=[-0.02, 0, 0.08], quat=[0.5, -0.5, 0.5, -0.5], fovy=70)
 
 
 def _add_capsules(spec: mujoco.MjSpec, robot: SimRobot) -> None:
@@ -195,7 +276,7 @@ def _add_capsules(spec: mujoco.MjSpec, robot: SimRobot) -> None:
 def build_robot(robot: SimRobot) -> mujoco.MjSpec:
     """Robot-only spec: URDF kinematics, capsule geometry, actuators, cameras, `grasp` site."""
     spec = mujoco.MjSpec.from_string(_urdf_without_meshes(robot))
-    spec.option.timestep = 0.01
+    spec.option.timestep = robot.timestep
     for name in robot.prune_bodies:
         spec.delete(spec.body(name))
     if robot.name == "tiago":
@@ -203,7 +284,7 @@ def build_robot(robot: SimRobot) -> mujoco.MjSpec:
         base = spec.body("base_footprint")
         base.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.25, 0.25, 0.14], pos=[0, 0, 0.15], group=1)
         base.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.1, 0.1, 0.3], pos=[-0.06, 0, 0.55], group=1)
-        head = spec.body("xtion_rgb_optical_frame")
+        head = spec.body(robot.base_camera_mount)
         # Optical frames look along +z with y down; MuJoCo cameras look along -z with y up.
         head.add_camera(name=robot.base_camera, quat=[0, 1, 0, 0], fovy=60)
         for axis, jname in (([1, 0, 0], "base_x"), ([0, 1, 0], "base_y")):
@@ -219,7 +300,9 @@ def build_robot(robot: SimRobot) -> mujoco.MjSpec:
             spec.body(f).add_geom(
                 type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.01, 0.008, 0.025], pos=[0, 0.01, 0.03], group=1
             )
-        hand.add_camera(name=robot.wrist_camera, pos=[0.06, 0, 0.0], quat=[0, 0, 1, 0], fovy=70)
+        spec.body(robot.wrist_camera_mount).add_camera(
+            name=robot.wrist_camera, pos=[0.06, 0, 0.0], quat=[0, 0, 1, 0], fovy=70
+        )
     _add_capsules(spec, robot)
     for g in spec.geoms:
         g.contype, g.conaffinity = 0, 0

@@ -109,8 +109,7 @@ DRAWER_HALF, DRAWER_HEIGHT, DRAWER_TRAVEL = (0.1, 0.12), 0.08, 0.2
 def build(config: SceneConfig) -> mujoco.MjModel:
     """Compiles robot + fixtures + `n_items` free item bodies into one MuJoCo model."""
     robot = robots.ROBOTS[config.robot]
-    spec = robots.build_robot(robot)
-    spec.option.timestep = 0.01
+    spec = robots.build_robot(robot)  # sets the robot's timestep (a divisor of its control period)
     spec.option.iterations, spec.option.ls_iterations = 4, 4
     spec.add_material(name="dummy")  # mjx.ray indexes mat_rgba, which must not be empty
     world = spec.worldbody
@@ -125,10 +124,11 @@ def build(config: SceneConfig) -> mujoco.MjModel:
         world.add_camera(name="overview", pos=[-1.2, -1.8, 2.2], xyaxes=[0.8, -0.6, 0, 0.35, 0.45, 0.82])
     else:
         spec.body(robot.root_body).pos = [0, 0, h]
+        world.add_camera(name="overview", pos=[1.6, -1.2, h + 1.1], xyaxes=[0.6, 0.8, 0, -0.35, 0.27, 0.9])
+    if robot.base_camera_mount is None:  # the record's external camera: fixed in the world
         world.add_camera(
             name=robot.base_camera, pos=[1.35, 0, h + 0.75], xyaxes=[0, 1, 0, -0.6, 0, 0.8], fovy=60
         )
-        world.add_camera(name="overview", pos=[1.6, -1.2, h + 1.1], xyaxes=[0.6, 0.8, 0, -0.35, 0.27, 0.9])
     if config.counter:
         counter = world.add_body(name="counter", pos=[0.6, 0, h])
         _box(counter, "counter_top", (0.4, 0.7, 0.02), (0, 0, -0.02), rgba=(0.8, 0.75, 0.65, 1))

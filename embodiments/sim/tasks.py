@@ -49,7 +49,7 @@ class TaskConfig:
     categories: tuple[str, ...]
     ood_categories: tuple[str, ...]
     horizon: int  # control steps per episode
-    control_hz: float = 20.0
+    control_hz: float | None = None  # None: the robot's registry record rate (Panda 15 Hz, TIAGo 20 Hz)
     image_size: int = 32
     split: str = "train"
     distinct_items: bool = False
@@ -97,7 +97,10 @@ class Task:
         m, r = self.mj_model, self.robot
         self.n_items = config.scene.n_items
         dt = m.opt.timestep
-        self.substeps = max(1, round(1.0 / (config.control_hz * dt)))
+        hz = r.control_hz if config.control_hz is None else config.control_hz
+        # The robot's timestep divides its own rate exactly; another rate is rounded to whole steps.
+        self.substeps = r.substeps if config.control_hz is None else max(1, round(1.0 / (hz * dt)))
+        self.control_hz = 1.0 / (self.substeps * dt)
         self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "grasp")
         self.site_body = int(m.site_bodyid[self.site])
         jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
@@ -265,7 +268,8 @@ class Task:
         ctrl = d.ctrl
         i = 0
         if r.holonomic_base:
-            v = jnp.clip(action[:3], jnp.array([-0.6, -0.6, -1.2]), jnp.array([0.6, 0.6, 1.2]))
+            lim = jnp.array([r.max_linear, r.max_linear, r.max_angular])  # the record's base limits
+            v = jnp.clip(action[:3], -lim, lim)
             yaw = d.qpos[self.base_qadr[2]]
             c, s = jnp.cos(yaw), jnp.sin(yaw)
             ctrl = ctrl.at[self.base_act].set(jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]))
