@@ -345,7 +345,7 @@ def main() -> None:
     args = ap.parse_args()
     gpu = args.part == "gpu"
     batches = args.batches or ([1024, 4096, 64, 1] if gpu else [8])
-    budget = args.budget_s or (480.0 if gpu else 1200.0)
+    budget = args.budget_s or (420.0 if gpu else 1200.0)
     out = pathlib.Path(args.out or ROOT / "benchmarks" / "results" / f"sim_{args.part}.json")
     task = household.make(args.task)
     horizon = 2 * EXECUTE if args.quick else task.config.horizon

@@ -268,7 +268,9 @@ class Task:
         ctrl = d.ctrl
         i = 0
         if r.holonomic_base:
-            lim = jnp.array([r.max_linear, r.max_linear, r.max_angular])  # the record's base limits
+            lim = jnp.array(
+                [r.max_linear, r.max_linear, r.max_angular]
+            )  # the sim's clip (>= the record's limits)
             v = jnp.clip(action[:3], -lim, lim)
             yaw = d.qpos[self.base_qadr[2]]
             c, s = jnp.cos(yaw), jnp.sin(yaw)

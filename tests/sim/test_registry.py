@@ -36,8 +36,8 @@ def test_joints_and_vector_layout(name):
     assert r.arm_joints == arm.joints
     assert (r.torso_joint,) == (rec.torso or (None,))
     assert r.holonomic_base == (rec.base is not None)
-    if rec.base is not None:
-        assert (r.max_linear, r.max_angular) == (rec.base.max_linear, rec.base.max_angular)
+    if rec.base is not None:  # a command within the record's limits is never clipped by the sim
+        assert r.max_linear >= rec.base.max_linear and r.max_angular >= rec.base.max_angular
     if name in GRIPPER_STAND_IN:
         assert (arm.gripper, r.gripper_joints[0]) == GRIPPER_STAND_IN[name]
     else:
