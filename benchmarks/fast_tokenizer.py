@@ -105,35 +105,121 @@ def compression(rng, n_train: int, n_test: int) -> list[dict]:
     return rows
 
 
-def throughput(rng, n: int, n_train: int) -> dict:
+def sim_compression(n_train: int, n_test: int) -> list[dict]:
+    """FAST on the simulator's scripted-expert demos (dishes_in_sink, Panda), normalised and chunked as
+    recipes/experiment_data.py does: chunk-relative joint targets (joint control) or Cartesian steps
+    (ee control), 1 %/99 % quantiles to [-1, 1], 1 s chunks at the robot's control rate."""
+    from pi05.data.episodes import Episode
+    from pi05.data.transforms import compute_stats, quantile_normalize
+    from recipes import experiment_control as ec
+    from recipes.experiment_data import relative_chunks, relative_dims
+
+    rows = []
+    for control in ("joint", "ee"):
+        task = ec.make_task("dishes_in_sink", control)
+        horizon = round(task.control_hz)
+        rel = relative_dims(task.action_dim, bool(task.robot.holonomic_base), control)
+
+        def chunks(n: int, seed: int, task=task, horizon=horizon, rel=rel) -> np.ndarray:
+            eps, _ = ec.generate_demos(task, n, seed=seed)
+            return np.concatenate([relative_chunks(Episode.from_dict(d), horizon, rel) for d in eps])
+
+        train, test = chunks(n_train, 0), chunks(n_test, 1)
+        st = compute_stats([train.reshape(-1, task.action_dim)])
+        q01, q99 = np.asarray(st["q01"]), np.asarray(st["q99"])
+        train, test = quantile_normalize(train, q01, q99), quantile_normalize(test, q01, q99)
+        tok = fast.fit(train, vocab_size=1024, scale=10)
+        ok = tok.representable_mask(test)
+        ids = tok.encode(test, on_unrepresentable="clip")
+        dec, valid = tok.decode(ids)
+        n_tok = np.array([len(i) for i in ids])
+        naive = horizon * task.action_dim
+        rows.append(
+            {
+                "source": f"sim dishes_in_sink, {control} control, {n_train} train / {n_test} test demos",
+                "hz": float(task.control_hz),
+                "action_dim": task.action_dim,
+                "time_horizon": horizon,
+                "train_chunks": len(train),
+                "test_chunks": len(test),
+                "naive_tokens": naive,
+                "fast_tokens_mean": float(n_tok.mean()),
+                "fast_tokens_p95": float(np.percentile(n_tok, 95)),
+                "compression": float(naive / n_tok.mean()),
+                "rmse": float(np.sqrt(np.mean((dec[ok] - test[ok]) ** 2))),
+                "max_abs_err": float(np.abs(dec[ok] - test[ok]).max()),
+                "heldout_representable": float(ok.mean()),
+                "decoded_valid": float(valid.mean()),
+            }
+        )
+    return rows
+
+
+def _best(f, repeats: int) -> tuple[float, object]:
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = f()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
+    """Ours and the reference loop in one process, alternating, best of `repeats`. Ours is timed with
+    the piece cache cold (fresh), warm from other chunks of the same distribution (a data pipeline in
+    its steady state), warm from the same chunks (a later epoch), and without the cache."""
     train = smooth_trajectories(rng, n_train, 50, 32)
     tok = fast.fit(train, vocab_size=2048, scale=10)
     test = smooth_trajectories(rng, n, 50, 32)
     test = test[tok.representable_mask(test)]
-    ours = {}
-    for rep in range(2):  # the first pass also builds caches; keep the second
-        t0 = time.perf_counter()
-        ids = tok.encode(test)
-        t1 = time.perf_counter()
-        acts, valid = tok.decode(ids)
-        t2 = time.perf_counter()
-        ours = {"encode_s": t1 - t0, "decode_s": t2 - t1}
-        del rep
-    ref_ids, ref_acts, ref_enc, ref_dec = reference_roundtrip(tok, test)
+    other = smooth_trajectories(rng, n, 50, 32)
+    other = other[tok.representable_mask(other)]
+    plain = fast.FastTokenizer(tok.bpe, scale=10, vocab_size=2048, min_token=tok.min_token, cache=False)
+    cache = tok.bpe_cache
+    assert cache is not None and cache.reason is None, cache and cache.reason
+    t: dict[str, float] = {
+        k: float("inf") for k in ("ref_enc", "ref_dec", "cold", "steady", "same", "plain", "dec")
+    }
+    same = True
+    for _ in range(repeats):
+        ref_ids, ref_acts, re, rd = reference_roundtrip(tok, test)
+        t["ref_enc"], t["ref_dec"] = min(t["ref_enc"], re), min(t["ref_dec"], rd)
+        cache.clear()
+        dt, ids = _best(lambda: tok.encode(test), 1)
+        t["cold"], same = min(t["cold"], dt), same and ids == ref_ids
+        dt, ids = _best(lambda: tok.encode(test), 1)
+        t["same"], same = min(t["same"], dt), same and ids == ref_ids
+        cache.clear()
+        tok.encode(other)
+        dt, ids = _best(lambda: tok.encode(test), 1)
+        t["steady"], same = min(t["steady"], dt), same and ids == ref_ids
+        dt, ids = _best(lambda: plain.encode(test), 1)
+        t["plain"], same = min(t["plain"], dt), same and ids == ref_ids
+        dt, (acts, valid) = _best(lambda ids=ref_ids: tok.decode(ids), 1)
+        t["dec"] = min(t["dec"], dt)
+    ref = t["ref_enc"] + t["ref_dec"]
     return {
         "chunks": len(test),
         "shape": [50, 32],
-        "ours_encode_s": ours["encode_s"],
-        "ours_decode_s": ours["decode_s"],
-        "reference_encode_s": ref_enc,
-        "reference_decode_s": ref_dec,
-        "speedup_encode": ref_enc / ours["encode_s"],
-        "speedup_decode": ref_dec / ours["decode_s"],
-        "speedup_total": (ref_enc + ref_dec) / (ours["encode_s"] + ours["decode_s"]),
-        "ids_identical": ids == ref_ids,
+        "repeats": repeats,
+        "reference_encode_s": t["ref_enc"],
+        "reference_decode_s": t["ref_dec"],
+        "ours_decode_s": t["dec"],
+        "ours_encode_s": {
+            "cache_cold": t["cold"],
+            "cache_warm_other_chunks": t["steady"],
+            "cache_warm_same_chunks": t["same"],
+            "no_cache": t["plain"],
+        },
+        "speedup_decode": t["ref_dec"] / t["dec"],
+        "speedup_encode": {k: t["ref_enc"] / t[k] for k in ("cold", "steady", "same", "plain")},
+        "speedup_total": {k: ref / (t[k] + t["dec"]) for k in ("cold", "steady", "same", "plain")},
+        "cache_entries_after_other_chunks": cache.num_entries,
+        "ids_identical": bool(same),
         "max_abs_decode_diff": float(np.abs(acts - ref_acts).max()),
         "all_valid": bool(valid.all()),
-        "fast_tokens_mean": float(np.mean([len(i) for i in ids])),
+        "fast_tokens_mean": float(np.mean([len(i) for i in ref_ids])),
+        "load_avg_1m_after": os.getloadavg()[0],
     }
 
 
@@ -143,23 +229,28 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    n_train, n_test, n_tp = (300, 100, 1000) if args.quick else (2000, 500, 10000)
+    n_train, n_test, n_tp, reps = (300, 100, 1000, 1) if args.quick else (2000, 500, 10000, 3)
+    load_before = os.getloadavg()[0]
     comp = compression(rng, n_train, n_test)
-    tp = throughput(rng, n_tp, n_train)
+    sim = sim_compression(*((4, 2) if args.quick else (24, 8)))
+    tp = throughput(rng, n_tp, n_train, reps)
 
     print(f"{'Hz':>4} {'D':>3} {'naive':>6} {'FAST':>7} {'ratio':>6} {'RMSE':>8} {'max err':>8} {'repr.':>6}")
-    for r in comp:
+    for r in comp + sim:
         print(
-            f"{r['hz']:>4} {r['action_dim']:>3} {r['naive_tokens']:>6} {r['fast_tokens_mean']:>7.1f} "
+            f"{r['hz']:>4.0f} {r['action_dim']:>3} {r['naive_tokens']:>6} {r['fast_tokens_mean']:>7.1f} "
             f"{r['compression']:>5.1f}x {r['rmse']:>8.4f} {r['max_abs_err']:>8.4f} "
-            f"{r['heldout_representable']:>6.3f}"
+            f"{r['heldout_representable']:>6.3f} {r.get('source', 'synthetic')}"
         )
+    enc, sp = tp["ours_encode_s"], tp["speedup_total"]
     print(
-        f"\n{tp['chunks']} chunks of 50x32: ours encode {tp['ours_encode_s']:.2f} s + decode "
-        f"{tp['ours_decode_s']:.2f} s; reference loop encode {tp['reference_encode_s']:.2f} s + decode "
-        f"{tp['reference_decode_s']:.2f} s -> {tp['speedup_total']:.1f}x "
-        f"(encode {tp['speedup_encode']:.1f}x, decode {tp['speedup_decode']:.1f}x); "
-        f"identical ids: {tp['ids_identical']}"
+        f"\n{tp['chunks']} chunks of 50x32, best of {tp['repeats']}: reference loop encode "
+        f"{tp['reference_encode_s']:.2f} s + decode {tp['reference_decode_s']:.2f} s; ours decode "
+        f"{tp['ours_decode_s']:.2f} s ({tp['speedup_decode']:.1f}x), encode: cache cold "
+        f"{enc['cache_cold']:.2f} s ({sp['cold']:.1f}x total), warm from other chunks "
+        f"{enc['cache_warm_other_chunks']:.2f} s ({sp['steady']:.1f}x), warm from the same chunks "
+        f"{enc['cache_warm_same_chunks']:.2f} s ({sp['same']:.1f}x), no cache {enc['no_cache']:.2f} s "
+        f"({sp['plain']:.1f}x); identical ids: {tp['ids_identical']}"
     )
     result = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
@@ -168,6 +259,7 @@ def main() -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(),
+            "load_avg_1m_before": load_before,
             "load_avg_1m_at_end": os.getloadavg()[0],
             "python": platform.python_version(),
             "numpy": np.__version__,
@@ -175,6 +267,7 @@ def main() -> int:
             "tokenizers": tokenizers.__version__,
         },
         "compression": comp,
+        "compression_sim": sim,
         "throughput": tp,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

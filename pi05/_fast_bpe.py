@@ -39,7 +39,7 @@ _NO_RANK = np.iinfo(np.int64).max
 # Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
 _MAX_ENTRIES = 1 << 21
 _MAX_COMPAT_IDS = 4096
-_MIN_ZERO_RUN = 8
+_MIN_ZERO_RUN = 12
 
 
 def _unsupported(cfg: dict) -> str | None:
@@ -104,6 +104,11 @@ class CachedBpe:
             pair_rank[(ia, ib)] = rank
             partners.setdefault(ia, {})[ib] = rank
         self.num_ids = n
+        self._tok_nbytes = np.zeros(n, np.int64)
+        for tok, i in vocab.items():
+            self._tok_nbytes[i] = len(tok)  # byte-level symbols: one per byte
+        ((newline, _),) = self.bpe.pre_tokenizer.pre_tokenize_str("\n")
+        self._newline_id = vocab.get(newline)
         self._creator_l, self._creator_r, self._rank_of = creator_l, creator_r, rank_of
         self._partners = partners
         return None
@@ -156,8 +161,9 @@ class CachedBpe:
         if zc and self.zero != _APOSTROPHE and self._compat.size:
             is_zero = v == self.zero
             check[:, 2:] = is_zero[:, 2:] & ~is_zero[:, 1:-1] & (cl[:, 1:] == zc) & (cls[:, :-2] == zc)
-            # Only before long zero runs: BPE merges short runs with their neighbours (measured: a cut
-            # before a run of 1 to 3 zeros crosses a merge 40-60% of the time, of 8 or more < 10%).
+            # Only before long zero runs: BPE merges short runs with their neighbours (measured on
+            # 50 x 32 chunks: a cut before 1 to 3 zeros crosses a merge 40-60% of the time, before 8
+            # or more < 10%; 12 gave the fastest encoding, cold and warm).
             run = _MIN_ZERO_RUN
             if n > run:
                 zsum = np.cumsum(is_zero, axis=1, dtype=np.int32)
@@ -179,25 +185,25 @@ class CachedBpe:
             self.clear()
         v = np.ascontiguousarray(v, dtype=np.int32)
         cut, check = self._cuts(v)
-        rows = np.arange(b)
         out: list[list[int]] = [[] for _ in range(b)]
+        rows, sub = np.arange(b), (v, cut, check)
         while rows.size:
-            tok, counts, bad = self._encode_rows(v[rows], cut[rows], check[rows])
+            tok, counts, bad = self._encode_rows(*sub)
             flat = tok.tolist()
             ends = np.cumsum(counts).tolist()
             redo = np.unique(bad // n)
-            redo_set = set(redo.tolist())
+            skip = set(redo.tolist())
             start = 0
             for i, (r, e) in enumerate(zip(rows.tolist(), ends, strict=True)):
-                if i not in redo_set:
+                if i not in skip:
                     out[r] = flat[start:e]
                 start = e
             # A crossing cut goes; the row is encoded again without it (at worst as one string).
-            sub_cut, sub_check = cut[rows], check[rows]
-            sub_cut.reshape(-1)[bad] = False
-            sub_check.reshape(-1)[bad] = False
-            cut[rows], check[rows] = sub_cut, sub_check
-            rows = rows[redo]
+            sv, sc, sk = sub
+            sc, sk = sc.copy(), sk.copy()
+            sc.reshape(-1)[bad] = False
+            sk.reshape(-1)[bad] = False
+            rows, sub = rows[redo], (sv[redo], sc[redo], sk[redo])
         return out
 
     def _encode_rows(self, v: np.ndarray, cut: np.ndarray, check: np.ndarray):
@@ -265,10 +271,7 @@ class CachedBpe:
         miss = np.flatnonzero(~hit)
         if miss.size:
             ukeys, first, inv = np.unique(keys[miss], return_index=True, return_inverse=True)
-            strings = [
-                _text(flat[s : s + n]) for s, n in zip(starts[miss[first]], lens[miss[first]], strict=True)
-            ]
-            new = self._add(strings)
+            new = self._add(*self._piece_strings(flat, starts[miss[first]], lens[miss[first]]))
             entry[miss] = new[inv.reshape(-1)]
             keys_all = np.concatenate([self._keys, ukeys])
             order = np.argsort(keys_all, kind="stable")
@@ -277,32 +280,88 @@ class CachedBpe:
         return entry
 
     def _lookup_strings(self, flat, starts, lens) -> np.ndarray:
-        strings = [_text(flat[s : s + n]) for s, n in zip(starts.tolist(), lens.tolist(), strict=True)]
+        strings, nbytes, spaced = self._piece_strings(flat, starts, lens)
         out = np.array([self._str_entry.get(s, -1) for s in strings], np.int64)
         miss = np.flatnonzero(out < 0)
         if miss.size:
-            todo = list(dict.fromkeys(strings[i] for i in miss))
-            for s, e in zip(todo, self._add(todo).tolist(), strict=True):
-                self._str_entry[s] = e
-            out[miss] = [self._str_entry[strings[i]] for i in miss]
+            todo: dict[str, int] = {}
+            for i in miss.tolist():
+                todo.setdefault(strings[i], i)
+            idx = np.array(list(todo.values()), np.int64)
+            for st, e in zip(todo, self._add(list(todo), nbytes[idx], spaced[idx]).tolist(), strict=True):
+                self._str_entry[st] = e
+            out[miss] = [self._str_entry[strings[i]] for i in miss.tolist()]
         return out
 
-    def _add(self, strings: list[str]) -> np.ndarray:
-        ids = self._encode_strings(strings)
-        lens = np.array([len(i) for i in ids], np.int64)
+    def _piece_strings(self, flat, starts, lens) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """The pieces as strings (one UTF-32 decode for all), their UTF-8 sizes and whether they hold
+        a space-class character."""
+        codes = flat[_ranges(starts, lens)]
+        text = _text(codes)
+        ends = np.cumsum(lens)
+        strings = [text[a:b] for a, b in zip((ends - lens).tolist(), ends.tolist(), strict=True)]
+        piece = np.repeat(np.arange(lens.size), lens)
+        size = np.where(codes < 0x80, 1, np.where(codes < 0x800, 2, 3))
+        nbytes = np.bincount(piece, weights=size, minlength=lens.size).astype(np.int64)
+        spaced = np.bincount(piece[self.classes()[codes] == 0], minlength=lens.size) > 0
+        return strings, nbytes, spaced
+
+    def _add(self, strings: list[str], nbytes: np.ndarray, spaced: np.ndarray) -> np.ndarray:
+        m = len(strings)
+        lens = np.zeros(m, np.int64)
+        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (string index, ids, lens)
+        joined = np.flatnonzero(~spaced)
+        if joined.size:
+            ids, jl = self._encode_joined([strings[i] for i in joined.tolist()], nbytes[joined])
+            parts.append((joined, ids, jl))
+        alone = np.flatnonzero(spaced)
+        if alone.size:
+            lists = self._encode_strings([strings[i] for i in alone.tolist()])
+            al = np.array([len(x) for x in lists], np.int64)
+            parts.append((alone, np.fromiter((t for x in lists for t in x), np.int64, int(al.sum())), al))
+        for idx, _, pl in parts:
+            lens[idx] = pl
         if (lens == 0).any():
             raise RuntimeError(
                 "tokenizers returned no ids for a non-empty piece; codes must be representable"
             )
-        new = np.arange(self.num_entries, self.num_entries + len(strings))
-        flat = np.fromiter((t for i in ids for t in i), np.int32, int(lens.sum()))
-        off = self._tok.size + np.concatenate([[0], np.cumsum(lens)[:-1]])
-        self._tok = np.concatenate([self._tok, flat])
-        self._e_off = np.concatenate([self._e_off, off])
+        off = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+        flat = np.zeros(int(lens.sum()), np.int32)
+        for idx, ids, pl in parts:
+            flat[_ranges(off[idx], pl)] = ids
+        new = np.arange(self.num_entries, self.num_entries + m)
+        self._e_first = np.concatenate([self._e_first, flat[off]])
+        self._e_last = np.concatenate([self._e_last, flat[off + lens - 1]])
+        self._e_off = np.concatenate([self._e_off, self._tok.size + off])
         self._e_len = np.concatenate([self._e_len, lens])
-        self._e_first = np.concatenate([self._e_first, flat[off - off[0]]])
-        self._e_last = np.concatenate([self._e_last, flat[off - off[0] + lens - 1]])
+        self._tok = np.concatenate([self._tok, flat])
         return new
+
+    def _encode_joined(self, strings: list[str], nbytes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Encode space-free pieces as a few long strings joined by newlines (one call, a few threads,
+        no per-string overhead). A newline is a word of its own that touches neither neighbour's
+        words, so each piece gets the words, and so the ids, it gets alone; the ids are split back by
+        their byte lengths, and any mismatch sends the pieces through one by one."""
+        groups = np.array_split(np.arange(len(strings)), min(len(strings), 4))
+        bigs = ["\n".join(strings[g[0] : g[-1] + 1]) for g in groups]
+        ids_out, lens_out = [], []
+        for g, enc in zip(groups, self._encode_strings(bigs), strict=True):
+            ids = np.asarray(enc, np.int64)
+            if self._newline_id is not None:
+                ids = ids[ids != self._newline_id]
+            ends = np.cumsum(self._tok_nbytes[ids])
+            piece_ends = np.cumsum(nbytes[g])
+            cut = np.searchsorted(ends, piece_ends)
+            if cut.size and (
+                cut[-1] != ids.size - 1 or (ends[np.minimum(cut, ends.size - 1)] != piece_ends).any()
+            ):
+                lists = self._encode_strings(strings[g[0] : g[-1] + 1])
+                ids = np.fromiter((t for x in lists for t in x), np.int64)
+                lens_out.append(np.array([len(x) for x in lists], np.int64))
+            else:
+                lens_out.append(np.diff(cut, prepend=-1))
+            ids_out.append(ids)
+        return np.concatenate(ids_out), np.concatenate(lens_out)
 
     def _encode_strings(self, strings: list[str]) -> list[list[int]]:
         encode_batch = getattr(self.bpe, "encode_batch_fast", self.bpe.encode_batch)
@@ -350,9 +409,15 @@ def _text(codes: np.ndarray) -> str:
 
 
 def _ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
-    """Concatenation of `arange(s, s + n)` for each (s, n), without a Python loop."""
+    """Concatenation of `arange(s, s + n)` for each (s, n), without a Python loop: a cumulative sum of
+    ones with a jump at each range's first element (faster than repeat + arange on millions)."""
+    keep = lens > 0
+    starts, lens = np.asarray(starts, np.int64)[keep], np.asarray(lens, np.int64)[keep]
     total = int(lens.sum())
     if total == 0:
         return np.zeros(0, np.int64)
-    shift = starts - (np.cumsum(lens) - lens)
-    return np.repeat(shift, lens) + np.arange(total)
+    step = np.ones(total, np.int64)
+    first = np.cumsum(lens) - lens
+    step[0] = starts[0]
+    step[first[1:]] = starts[1:] - (starts[:-1] + lens[:-1] - 1)
+    return np.cumsum(step, out=step)

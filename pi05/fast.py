@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -248,7 +249,8 @@ class FastTokenizer:
         if not np.isfinite(x).all():
             raise FastEncodeError("chunks contain NaN or inf")
         coeff = np.matmul(dct_matrix(x.shape[1]), x)
-        return np.rint(coeff * self.scale).astype(np.int64)
+        coeff *= self.scale
+        return np.rint(coeff, out=coeff).astype(np.int64)
 
     def representable_mask(self, chunks: Float[np.ndarray, "B T D"]) -> Bool[np.ndarray, " B"]:
         """Which chunks encode exactly (every shifted coefficient has a vocabulary symbol)."""
@@ -259,6 +261,9 @@ class FastTokenizer:
         return q.reshape(q.shape[0], -1) - self.min_token
 
     def _representable(self, v: np.ndarray) -> np.ndarray:
+        lo, hi = (int(v.min()), int(v.max())) if v.size else (0, 0)
+        if lo >= 0 and hi < _MAX_CODEPOINT and self.representable[lo : hi + 1].all():
+            return np.ones(v.shape, bool)  # the usual case, without a gather per coefficient
         inside = (v >= 0) & (v < _MAX_CODEPOINT)
         return inside & self.representable[np.where(inside, v, 0)]
 
@@ -319,9 +324,9 @@ class FastTokenizer:
                 f"time_horizon={t}, action_dim={d}"
             )
         b = len(id_lists)
-        rows = [np.asarray(r, dtype=np.int64).reshape(-1) for r in id_lists]
-        lens = np.array([r.size for r in rows], dtype=np.int64)
-        flat = np.concatenate(rows) if b and lens.sum() else np.zeros(0, np.int64)
+        rows = [r if isinstance(r, list) else np.asarray(r, dtype=np.int64).reshape(-1) for r in id_lists]
+        lens = np.fromiter(map(len, rows), np.int64, b)
+        flat = np.fromiter(itertools.chain.from_iterable(rows), np.int64, int(lens.sum()))
         row_of = np.repeat(np.arange(b), lens)
         in_vocab = (flat >= 0) & (flat < self.num_ids)
         ids_ok = np.ones(b, bool)
@@ -343,7 +348,7 @@ class FastTokenizer:
         sel = safe[good[row_of]]
         values[good] = self._cp[_ranges(self._cp_off[sel], self._cp_len[sel])].reshape(-1, n)
         for i in np.flatnonzero(ids_ok & ~simple).tolist():
-            ids = rows[i]
+            ids = np.asarray(rows[i], dtype=np.int64)
             raw = self._id_bytes[_ranges(self._id_offset[ids], self._id_nbytes[ids])].tobytes()
             try:
                 s = raw.decode("utf-8")
@@ -364,7 +369,9 @@ class FastTokenizer:
                 f"{len(reasons)} of {b} FAST sequence(s) are invalid: "
                 + "; ".join(f"row {i}: {reasons[i]}" for i in first)
             )
-        coeff = (values + self.min_token).reshape(b, t, d).astype(np.float64) / self.scale
+        coeff = values.reshape(b, t, d).astype(np.float64)
+        coeff += self.min_token
+        coeff /= self.scale
         actions = np.matmul(dct_matrix(t).T, coeff)
         actions[~valid] = 0.0
         return actions, valid
