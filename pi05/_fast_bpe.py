@@ -185,39 +185,32 @@ class CachedBpe:
             self.clear()
         v = np.ascontiguousarray(v, dtype=np.int32)
         cut, check = self._cuts(v)
-        out: list[list[int]] = [[] for _ in range(b)]
-        rows, sub = np.arange(b), (v, cut, check)
-        while rows.size:
-            tok, counts, bad = self._encode_rows(*sub)
-            flat = tok.tolist()
-            ends = np.cumsum(counts).tolist()
-            redo = np.unique(bad // n)
-            skip = set(redo.tolist())
-            start = 0
-            for i, (r, e) in enumerate(zip(rows.tolist(), ends, strict=True)):
-                if i not in skip:
-                    out[r] = flat[start:e]
-                start = e
-            # A crossing cut goes; the row is encoded again without it (at worst as one string).
-            sv, sc, sk = sub
-            sc, sk = sc.copy(), sk.copy()
-            sc.reshape(-1)[bad] = False
-            sk.reshape(-1)[bad] = False
-            rows, sub = rows[redo], (sv[redo], sc[redo], sk[redo])
-        return out
-
-    def _encode_rows(self, v: np.ndarray, cut: np.ndarray, check: np.ndarray):
-        b, n = v.shape
         flat = v.reshape(-1)
         starts = np.flatnonzero(cut.reshape(-1))
         lens = np.diff(starts, append=flat.size)
         entry = self._lookup(flat, starts, lens, n)
-        k = np.flatnonzero(check.reshape(-1)[starts])
-        bad = starts[k[~self._compatible(self._e_last[entry[k - 1]], self._e_first[entry[k]])]]
+        checked = check.reshape(-1)[starts]  # piece whose left edge is a zero cut
+        todo = np.flatnonzero(checked)
+        while todo.size:
+            bad = todo[~self._compatible(self._e_last[entry[todo - 1]], self._e_first[entry[todo]])]
+            if not bad.size:
+                break
+            # A merge would cross these cuts: join each such piece to its left neighbour, encode the
+            # joined pieces, and check again the cuts next to them.
+            keep = np.ones(starts.size, bool)
+            keep[bad] = False
+            new_index = np.cumsum(keep) - 1
+            joined = np.unique(new_index[bad - 1])
+            starts, entry, checked = starts[keep], entry[keep], checked[keep]
+            lens = np.diff(starts, append=flat.size)
+            entry[joined] = self._lookup(flat, starts[joined], lens[joined], n)
+            near = np.unique(np.concatenate([joined, joined + 1]))
+            near = near[near < starts.size]
+            todo = near[checked[near]]
         tl = self._e_len[entry]
-        tok = self._tok[_ranges(self._e_off[entry], tl)]
-        counts = np.bincount(starts // n, weights=tl, minlength=b).astype(np.int64)
-        return tok, counts, bad
+        tok = self._tok[_ranges(self._e_off[entry], tl)].tolist()
+        ends = np.cumsum(np.bincount(starts // n, weights=tl, minlength=b).astype(np.int64)).tolist()
+        return [tok[a:e] for a, e in zip([0, *ends[:-1]], ends, strict=True)]
 
     def _lookup(self, flat: np.ndarray, starts: np.ndarray, lens: np.ndarray, n: int) -> np.ndarray:
         bits = max(1, (self.max_code + 1).bit_length())

@@ -217,7 +217,7 @@ class FastTokenizer:
         self._id_whole = np.array([bool(c) or not p for c, p in zip(id_cps, pieces, strict=True)], bool)
         self._cp_len = np.array([len(c) for c in id_cps], np.int64)
         self._cp_off = np.concatenate([[0], np.cumsum(self._cp_len)[:-1]]).astype(np.int64)
-        self._cp = np.array([x for c in id_cps for x in c], np.int64)
+        self._cp = np.array([x for c in id_cps for x in c], np.int32)
         self.max_value = int(np.flatnonzero(known).max()) if known.any() else -1
         # Nearest representable value for clipping (ties go down).
         idx = np.flatnonzero(known)
@@ -243,6 +243,9 @@ class FastTokenizer:
 
     def quantize(self, chunks: Float[np.ndarray, "B T D"]) -> Int[np.ndarray, "B T D"]:
         """Rounded, scaled DCT coefficients (before the `min_token` shift), float64 throughout."""
+        return self._rounded(chunks).astype(np.int64)
+
+    def _rounded(self, chunks: Float[np.ndarray, "B T D"]) -> np.ndarray:
         x = np.asarray(chunks, dtype=np.float64)
         if x.ndim != 3:
             raise ValueError(f"chunks must have shape [B, T, D], got shape {x.shape}")
@@ -250,20 +253,27 @@ class FastTokenizer:
             raise FastEncodeError("chunks contain NaN or inf")
         coeff = np.matmul(dct_matrix(x.shape[1]), x)
         coeff *= self.scale
-        return np.rint(coeff, out=coeff).astype(np.int64)
+        return np.rint(coeff, out=coeff)
 
     def representable_mask(self, chunks: Float[np.ndarray, "B T D"]) -> Bool[np.ndarray, " B"]:
         """Which chunks encode exactly (every shifted coefficient has a vocabulary symbol)."""
         return self._representable(self._shifted(chunks)).all(axis=1)
 
     def _shifted(self, chunks: Float[np.ndarray, "B T D"]) -> np.ndarray:
-        q = self.quantize(chunks)
-        return q.reshape(q.shape[0], -1) - self.min_token
+        # int32 halves the memory traffic; values beyond any code point are clipped first, so they
+        # stay unrepresentable instead of wrapping around.
+        r = self._rounded(chunks)
+        r -= self.min_token
+        np.clip(r, -1, 2 * _MAX_CODEPOINT, out=r)
+        return r.reshape(r.shape[0], -1).astype(np.int32)
 
     def _representable(self, v: np.ndarray) -> np.ndarray:
         lo, hi = (int(v.min()), int(v.max())) if v.size else (0, 0)
-        if lo >= 0 and hi < _MAX_CODEPOINT and self.representable[lo : hi + 1].all():
-            return np.ones(v.shape, bool)  # the usual case, without a gather per coefficient
+        if lo >= 0 and hi < _MAX_CODEPOINT:
+            # The usual case, without a gather per coefficient: no value hits one of the few holes.
+            holes = np.flatnonzero(~self.representable[lo : hi + 1])
+            if holes.size <= 8 and not any((v == lo + h).any() for h in holes.tolist()):
+                return np.ones(v.shape, bool)
         inside = (v >= 0) & (v < _MAX_CODEPOINT)
         return inside & self.representable[np.where(inside, v, 0)]
 
@@ -286,7 +296,7 @@ class FastTokenizer:
         if not ok.all():
             if on_unrepresentable == "raise":
                 bad = np.flatnonzero(~ok.all(axis=1))
-                vals = v[~ok] + self.min_token
+                vals = self.quantize(np.asarray(chunks)[bad[:8]]).reshape(-1)[~ok[bad[:8]].reshape(-1)]
                 raise FastEncodeError(
                     f"{bad.size} chunk(s) (first: {bad[:8].tolist()}) have quantised DCT coefficients "
                     f"the FAST vocabulary cannot represent (e.g. {vals[:4].tolist()}; representable "
@@ -333,7 +343,7 @@ class FastTokenizer:
         ids_ok[row_of[~in_vocab]] = False
         safe = np.where(in_vocab, flat, 0)
         n = t * d
-        values = np.zeros((b, n), dtype=np.int64)
+        values = np.zeros((b, n), dtype=np.int32)
         reasons: dict[int, str] = {
             int(i): f"ids outside the vocabulary [0, {self.num_ids})" for i in np.flatnonzero(~ids_ok)
         }

@@ -339,3 +339,26 @@ def test_cache_falls_back_when_preconditions_fail(fitted):
     x = x[tok.representable_mask(x)]
     codes = tok.quantize(x).reshape(len(x), -1) - tok.min_token
     assert tok.encode(x) == [bpe.encode(s).ids for s in ("".join(map(chr, r)) for r in codes)]
+
+
+@needs_oracle
+def test_decode_table_path_equals_byte_path(oracle):
+    """Ids that are whole UTF-8 decode through the id -> code point table; forcing every row through
+    the byte path gives the same actions and the same flags (incl. split UTF-8 and bad sequences)."""
+    tok, _, ids = oracle
+    lead = tok.bpe.token_to_id("Â")
+    rng = np.random.default_rng(0)
+    seqs = [list(s) for s in ids]
+    seqs += [s[:-1] for s in ids[:3]] + [[*ids[4][:-1], lead, ids[4][-1]], [*ids[5], 5000], []]
+    for _ in range(20):  # random ids spliced in, partial-UTF-8 tokens included
+        s = list(ids[rng.integers(len(ids))])
+        s[rng.integers(len(s))] = int(rng.integers(tok.num_ids))
+        seqs.append(s)
+    fast_acts, fast_valid = tok.decode(seqs, time_horizon=50, action_dim=7)
+    assert fast_valid[: len(ids)].all() and not fast_valid[len(ids) : len(ids) + 6].any()
+    slow = fast.load(ORACLE)
+    slow._id_whole[:] = False
+    slow_acts, slow_valid = slow.decode(seqs, time_horizon=50, action_dim=7)
+    np.testing.assert_array_equal(fast_valid, slow_valid)
+    np.testing.assert_array_equal(fast_acts, slow_acts)
+    assert not tok._id_whole.all()  # the oracle has ids that are part of a UTF-8 sequence
