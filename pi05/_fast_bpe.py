@@ -39,7 +39,7 @@ _NO_RANK = np.iinfo(np.int64).max
 # Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
 _MAX_ENTRIES = 1 << 21
 _MAX_COMPAT_IDS = 4096
-_MIN_ZERO_RUN = 12
+_MIN_ZERO_RUN = 8
 
 
 def _unsupported(cfg: dict) -> str | None:
@@ -81,6 +81,7 @@ class CachedBpe:
         if self.reason is None:
             self.reason = self._build_merges(cfg["model"])
         self._classes: np.ndarray | None = None
+        self._pair_cut: np.ndarray | None = None
         self.clear()
 
     def _build_merges(self, model: dict) -> str | None:
@@ -150,30 +151,42 @@ class CachedBpe:
         return self._classes
 
     def _cuts(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n = v.shape[1]
-        cls = self.classes()[v]
-        left, cl, cr = v[:, :-1], cls[:, :-1], cls[:, 1:]
-        cut = np.zeros(v.shape, bool)
-        cut[:, 0] = True
-        cut[:, 1:] = (cl != cr) & (cl != 0) & (cr != 0) & (left != _APOSTROPHE)
-        check = np.zeros(v.shape, bool)
-        zc = int(self.classes()[self.zero]) if self.zero <= self.max_code else 0
-        if zc and self.zero != _APOSTROPHE and self._compat.size:
-            is_zero = v == self.zero
-            check[:, 2:] = is_zero[:, 2:] & ~is_zero[:, 1:-1] & (cl[:, 1:] == zc) & (cls[:, :-2] == zc)
+        """(cut before position c, that cut is a zero cut to check), on the flat codes and then fixed
+        at the row edges: one pass per condition over contiguous memory."""
+        b, n = v.shape
+        cls = self.classes()
+        if self._pair_cut is None:
+            # Pair (left, right) of classes 0 none / 1 letter / 2 number / 3 other / 4 apostrophe.
+            c5 = cls.copy()
+            if self.max_code >= _APOSTROPHE:
+                c5[_APOSTROPHE] = 4
+            regex = np.array([0, 1, 2, 3, 3])
+            lc, rc = np.divmod(np.arange(25), 5)
+            self._class5, self._pair_cut = c5, (lc != 0) & (rc != 0) & (lc != 4) & (regex[lc] != regex[rc])
+        f = v.reshape(-1)
+        c5 = self._class5[f]
+        cut = np.empty(f.size, bool)
+        cut[0] = True
+        cut[1:] = self._pair_cut[c5[:-1] * 5 + c5[1:]]
+        check = np.zeros(f.size, bool)
+        zc = int(cls[self.zero]) if self.zero <= self.max_code else 0
+        run = _MIN_ZERO_RUN
+        if zc and self.zero != _APOSTROPHE and self._compat.size and n > run + 2:
+            is_zero = f == self.zero
+            in_class = c5 == zc
+            check[2:] = is_zero[2:] & ~is_zero[1:-1] & in_class[1:-1] & in_class[:-2]
             # Only before long zero runs: BPE merges short runs with their neighbours (measured on
             # 50 x 32 chunks: a cut before 1 to 3 zeros crosses a merge 40-60% of the time, before 8
-            # or more < 10%; 12 gave the fastest encoding, cold and warm).
-            run = _MIN_ZERO_RUN
-            if n > run:
-                zsum = np.cumsum(is_zero, axis=1, dtype=np.int32)
-                long_run = np.zeros(v.shape, bool)
-                long_run[:, 1 : n - run + 1] = (zsum[:, run:] - zsum[:, :-run]) == run
-                check &= long_run
-            else:
-                check[:] = False
+            # or more < 10%; 4 to 12 encode about as fast, 8 was best when cold).
+            zsum = np.cumsum(is_zero, dtype=np.int32)
+            check[1 : f.size - run + 1] &= (zsum[run:] - zsum[:-run]) == run
+            check[f.size - run + 1 :] = False
+            rows = check.reshape(b, n)
+            rows[:, :2] = False
+            rows[:, n - run + 1 :] = False  # the run would reach into the next row
             cut |= check
-        return cut, check
+        cut.reshape(b, n)[:, 0] = True
+        return cut.reshape(b, n), check.reshape(b, n)
 
     # ---- encode ---------------------------------------------------------------------------------
 

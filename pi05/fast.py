@@ -218,6 +218,7 @@ class FastTokenizer:
         self._cp_len = np.array([len(c) for c in id_cps], np.int64)
         self._cp_off = np.concatenate([[0], np.cumsum(self._cp_len)[:-1]]).astype(np.int64)
         self._cp = np.array([x for c in id_cps for x in c], np.int32)
+        self._cp_float: np.ndarray | None = None
         self.max_value = int(np.flatnonzero(known).max()) if known.any() else -1
         # Nearest representable value for clipping (ties go down).
         idx = np.flatnonzero(known)
@@ -343,7 +344,6 @@ class FastTokenizer:
         ids_ok[row_of[~in_vocab]] = False
         safe = np.where(in_vocab, flat, 0)
         n = t * d
-        values = np.zeros((b, n), dtype=np.int32)
         reasons: dict[int, str] = {
             int(i): f"ids outside the vocabulary [0, {self.num_ids})" for i in np.flatnonzero(~ids_ok)
         }
@@ -356,7 +356,14 @@ class FastTokenizer:
         for i in np.flatnonzero(simple & ~good):
             reasons[int(i)] = f"{count[i]} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
         sel = safe[good[row_of]]
-        values[good] = self._cp[_ranges(self._cp_off[sel], self._cp_len[sel])].reshape(-1, n)
+        # Coefficients straight from a float table of (code + min_token) / scale: the same float
+        # operations as on the integers, without the integer [B, T*D] array.
+        table = self._cp_coeff(self._cp_off[sel], self._cp_len[sel])
+        if good.all():
+            coeff = table.reshape(b, t, d)
+        else:
+            coeff = np.zeros((b, t, d))
+            coeff[good] = table.reshape(-1, t, d)
         for i in np.flatnonzero(ids_ok & ~simple).tolist():
             ids = np.asarray(rows[i], dtype=np.int64)
             raw = self._id_bytes[_ranges(self._id_offset[ids], self._id_nbytes[ids])].tobytes()
@@ -368,9 +375,11 @@ class FastTokenizer:
             if len(s) != n:
                 reasons[i] = f"{len(s)} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
                 continue
-            values[i] = np.frombuffer(s.encode("utf-32-le"), dtype="<u4")
-            if not self._representable(values[i]).all():
+            values = np.frombuffer(s.encode("utf-32-le"), dtype="<u4").astype(np.int64)
+            if not self._representable(values).all():
                 reasons[i] = "coefficient outside the representable range"
+                continue
+            coeff[i] = ((values + self.min_token).astype(np.float64) / self.scale).reshape(t, d)
         valid = np.ones(b, bool)
         valid[list(reasons)] = False
         if strict and reasons:
@@ -379,12 +388,14 @@ class FastTokenizer:
                 f"{len(reasons)} of {b} FAST sequence(s) are invalid: "
                 + "; ".join(f"row {i}: {reasons[i]}" for i in first)
             )
-        coeff = values.reshape(b, t, d).astype(np.float64)
-        coeff += self.min_token
-        coeff /= self.scale
         actions = np.matmul(dct_matrix(t).T, coeff)
         actions[~valid] = 0.0
         return actions, valid
+
+    def _cp_coeff(self, starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+        if self._cp_float is None:
+            self._cp_float = (self._cp.astype(np.int64) + self.min_token).astype(np.float64) / self.scale
+        return self._cp_float[_ranges(starts, lens)]
 
     # ---- persistence --------------------------------------------------------------------------------
 
