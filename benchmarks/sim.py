@@ -187,7 +187,7 @@ class Batch:
         self.trace_s = time.perf_counter() - t0
         self.block = lowered.compile()
         self.block_compile_s = time.perf_counter() - t0 - self.trace_s
-        self.rubric = jax.jit(jax.vmap(task.rubric))
+        self.rubric = jax.jit(jax.vmap(task.rubric)).lower(state).compile()  # not inside the timing
 
     def _keys(self, call: int):
         return jax.random.split(jax.random.fold_in(jax.random.key(1), call), self.k)
@@ -220,7 +220,8 @@ def mjx_batch(res: Results, task: Task, b: int, policy, params, horizon: int, go
     res[f"{tag}_compile_s"] = {"block_trace": round(bt.trace_s, 1), "block": round(bt.block_compile_s, 1)}
     state = bt.reset(jax.random.key(0), b)
     res[f"{tag}_env_steps_per_s"] = bt.env_steps_per_s(state)
-    bt.episodes(seed=1)  # warm-up (first calls allocate)
+    if b <= 64:  # warm-up; large batches are warm from the block calls above (and costly)
+        bt.episodes(seed=1)
     dt, rub = bt.episodes(seed=2)
     res[f"{tag}_episodes_per_hour"] = 3600.0 * b / dt
     res[f"{tag}_episode_batch_s"] = dt
@@ -251,14 +252,21 @@ try:
     m = t.mj_model
     m.body_pos[:], m.geom_size[:], m.geom_rgba[:] = layout.body_pos, layout.geom_size, layout.geom_rgba
     d = mujoco.MjData(m); d.qpos[:] = qpos; mujoco.mj_forward(m, d)
-    r = mujoco.Renderer(m, {size}, {size})
-    for cam in t.cameras:  # the first frame of a context compiles shaders
-        r.update_scene(d, camera=cam); r.render()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < {seconds}:
-        for cam in t.cameras:
-            r.update_scene(d, camera=cam); img = r.render(); n += 1
-    out = {{"frames_per_s": n / (time.perf_counter() - t0), "mean_pixel": float(img.mean())}}
+    def fps(shadowsize):
+        m.vis.quality.shadowsize = shadowsize  # read when the GL context is made
+        r = mujoco.Renderer(m, {size}, {size})
+        for cam in t.cameras:  # the first frame of a context compiles shaders
+            r.update_scene(d, camera=cam); r.render()
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < {seconds}:
+            for cam in t.cameras:
+                r.update_scene(d, camera=cam); img = r.render(); n += 1
+        return n / (time.perf_counter() - t0), float(img.mean())
+    shadow = int(m.vis.quality.shadowsize)
+    f_shadow, _ = fps(shadow)
+    f_plain, mean = fps(0)
+    out = {{"frames_per_s": f_plain, "frames_per_s_with_shadows": f_shadow, "shadowsize": shadow,
+            "mean_pixel": mean}}
 except Exception as e:
     out = {{"error": type(e).__name__ + ": " + str(e)[:400]}}
 print("RESULT " + json.dumps(out))
@@ -266,7 +274,8 @@ print("RESULT " + json.dumps(out))
 
 
 def mujoco_renderer(task: str, size: int, gl: str, seconds: float) -> dict:
-    """`mujoco.Renderer` frames/s with MUJOCO_GL=`gl`, in a child process (GL backends are per process)."""
+    """`mujoco.Renderer` frames/s with MUJOCO_GL=`gl`, in a child process (GL backends are per process):
+    without shadows (like the ray caster) and with the model's default shadow map."""
     code = RENDER_CHILD.format(root=str(ROOT), task=task, size=size, seconds=seconds)
     env = {**os.environ, "MUJOCO_GL": gl, "PYOPENGL_PLATFORM": "" if gl == "glfw" else gl}
     try:

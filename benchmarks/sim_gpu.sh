@@ -14,7 +14,7 @@ cd "$(dirname "$0")/.."
 for d in .whl .simdata/robots; do
   [ -d "$d" ] || { echo "missing $d (carry .whl and .simdata; run scripts/pack_sim_assets.py)" >&2; exit 2; }
 done
-PY=${PYTHON:-python}
+PY=${PYTHON:-$(command -v python || command -v python3)}
 if ! "$PY" -c "import mujoco, mujoco.mjx" 2>/dev/null; then
   "$PY" -m pip install -q --no-index --no-deps --find-links .whl \
     mujoco mujoco-core mujoco-mjx glfw pyopengl trimesh etils
