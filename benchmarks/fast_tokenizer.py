@@ -5,11 +5,14 @@
 
 - Compression: FAST tokens per 1 s chunk vs naive per-dimension 256-bin tokens (T * D), on smooth
   synthetic trajectories at 15 Hz and 50 Hz with 7 and 14 dimensions; FAST is fitted on a training set
-  and measured on held-out chunks (the FAST paper: 3.6x at 15 Hz on DROID, 13.2x at 50 Hz, 14-D).
+  and measured on held-out chunks (the FAST paper: 3.6x at 15 Hz on DROID, 13.2x at 50 Hz, 14-D);
+  and on the simulator's scripted-expert demos (dishes_in_sink, Panda at 15 Hz, joint and ee control),
+  normalised and chunked as recipes/experiment_data.py does, fitted on some demos, measured on others.
 - Round-trip RMSE in normalised units at scale 10 (bound: 0.5 / scale per coefficient).
-- Throughput: encode + decode of 10 000 chunks of 50 x 32 with `pi05.fast` (batched, vectorised) against
-  the reference algorithm run per chunk (scipy DCT + `tokenizers` encode / decode + Python chr/ord),
-  and a check that both give the same ids.
+- Throughput: encode + decode of 10 000 chunks of 50 x 32 with `pi05.fast` (batched, vectorised, with
+  its piece cache over the tokenizer's BPE cold, warm from other chunks, warm from the same chunks,
+  and off) against the reference algorithm run per chunk (scipy DCT + `tokenizers` encode / decode +
+  Python chr/ord), alternating in one process, best of 3; every variant must give the reference ids.
 """
 
 from __future__ import annotations

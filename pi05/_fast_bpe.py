@@ -40,6 +40,7 @@ _NO_RANK = np.iinfo(np.int64).max
 _MAX_ENTRIES = 1 << 21
 _MAX_COMPAT_IDS = 4096
 _MIN_ZERO_RUN = 8
+_BLOCK_CODES = 1 << 19
 
 
 def _unsupported(cfg: dict) -> str | None:
@@ -197,6 +198,12 @@ class CachedBpe:
         if self.num_entries > _MAX_ENTRIES:
             self.clear()
         v = np.ascontiguousarray(v, dtype=np.int32)
+        # Blocks of rows keep the temporaries in cache and out of fresh pages.
+        step = max(1, _BLOCK_CODES // n)
+        return [ids for s in range(0, b, step) for ids in self._encode_block(v[s : s + step])]
+
+    def _encode_block(self, v: np.ndarray) -> list[list[int]]:
+        b, n = v.shape
         cut, check = self._cuts(v)
         flat = v.reshape(-1)
         starts = np.flatnonzero(cut.reshape(-1))

@@ -51,6 +51,8 @@ __all__ = [
 # Largest code point we tabulate: anything above cannot be represented by a FAST vocabulary of a few
 # thousand tokens (3-byte UTF-8 symbols would all have to have been seen in training).
 _MAX_CODEPOINT = 1 << 16
+# Rows per block in encode / decode: about this many coefficients, so temporaries stay in cache.
+_BLOCK_CODES = 1 << 18
 
 
 class FastEncodeError(ValueError):
@@ -262,11 +264,19 @@ class FastTokenizer:
 
     def _shifted(self, chunks: Float[np.ndarray, "B T D"]) -> np.ndarray:
         # int32 halves the memory traffic; values beyond any code point are clipped first, so they
-        # stay unrepresentable instead of wrapping around.
-        r = self._rounded(chunks)
-        r -= self.min_token
-        np.clip(r, -1, 2 * _MAX_CODEPOINT, out=r)
-        return r.reshape(r.shape[0], -1).astype(np.int32)
+        # stay unrepresentable instead of wrapping around. Blocks of rows keep temporaries small.
+        x = np.asarray(chunks)
+        if x.ndim != 3:
+            raise ValueError(f"chunks must have shape [B, T, D], got shape {x.shape}")
+        b, t, d = x.shape
+        out = np.empty((b, t * d), np.int32)
+        step = max(1, _BLOCK_CODES // max(t * d, 1))
+        for s in range(0, b, step):
+            r = self._rounded(x[s : s + step])
+            r -= self.min_token
+            np.clip(r, -1, 2 * _MAX_CODEPOINT, out=r)
+            out[s : s + step] = r.reshape(-1, t * d)
+        return out
 
     def _representable(self, v: np.ndarray) -> np.ndarray:
         lo, hi = (int(v.min()), int(v.max())) if v.size else (0, 0)
@@ -355,15 +365,16 @@ class FastTokenizer:
         good = simple & (count == n)
         for i in np.flatnonzero(simple & ~good):
             reasons[int(i)] = f"{count[i]} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
-        sel = safe[good[row_of]]
-        # Coefficients straight from a float table of (code + min_token) / scale: the same float
-        # operations as on the integers, without the integer [B, T*D] array.
-        table = self._cp_coeff(self._cp_off[sel], self._cp_len[sel])
-        if good.all():
-            coeff = table.reshape(b, t, d)
-        else:
-            coeff = np.zeros((b, t, d))
-            coeff[good] = table.reshape(-1, t, d)
+        # Coefficients straight from a float table of (code + min_token) / scale (the same float
+        # operations as on the integers), in blocks of rows that stay in cache.
+        coeff = np.zeros((b, t, d))
+        first_id = np.cumsum(lens) - lens
+        good_rows = np.flatnonzero(good)
+        step = max(1, _BLOCK_CODES // n)
+        for s in range(0, good_rows.size, step):
+            blk = good_rows[s : s + step]
+            sel = safe[_ranges(first_id[blk], lens[blk])]
+            coeff[blk] = self._cp_coeff(self._cp_off[sel], self._cp_len[sel]).reshape(-1, t, d)
         for i in np.flatnonzero(ids_ok & ~simple).tolist():
             ids = np.asarray(rows[i], dtype=np.int64)
             raw = self._id_bytes[_ranges(self._id_offset[ids], self._id_nbytes[ids])].tobytes()
@@ -388,9 +399,11 @@ class FastTokenizer:
                 f"{len(reasons)} of {b} FAST sequence(s) are invalid: "
                 + "; ".join(f"row {i}: {reasons[i]}" for i in first)
             )
-        actions = np.matmul(dct_matrix(t).T, coeff)
-        actions[~valid] = 0.0
-        return actions, valid
+        inverse = dct_matrix(t).T
+        for s in range(0, b, step):  # in place, block by block: coeff becomes the actions
+            coeff[s : s + step] = np.matmul(inverse, coeff[s : s + step])
+        coeff[~valid] = 0.0
+        return coeff, valid
 
     def _cp_coeff(self, starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
         if self._cp_float is None:
