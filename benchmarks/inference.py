@@ -163,10 +163,21 @@ def main():
             ti = common.timeit(inf_c, model, obs, noise, iters=args.iters)
             r["infer"] = ti
             r["infer_compile_s"] = time.perf_counter() - t0
+            # Each decoded token reads the whole backbone stream, the tied embedding (logits) and the cache.
+            backbone_bytes = sum(
+                x.size * x.dtype.itemsize
+                for x in jax.tree.leaves(
+                    eqx.filter((model.llm.blocks.streams[0], model.llm.embedder), eqx.is_array)
+                )
+            )
+            decode_ms = (backbone_bytes + kv_bytes) / (ceil["copy_tb_s"] * 1e12) * 1e3
+            r["decode_gb_per_token"] = (backbone_bytes + kv_bytes) / 1e9
+            r["infer_floor_ms"] = floor_ms + args.subtask_tokens * decode_ms
             rows.append(
                 (
                     f"infer ({args.subtask_tokens}-token subtask) b=1",
-                    f"median {ti['median_ms']:.2f} ms  min {ti['min_ms']:.2f} ms",
+                    f"median {ti['median_ms']:.2f} ms  min {ti['min_ms']:.2f} ms  "
+                    f"(floor {r['infer_floor_ms']:.2f} ms: + {decode_ms:.2f} ms per token)",
                 )
             )
         results[f"batch_{b}"] = r
