@@ -108,24 +108,56 @@ def compression(rng, n_train: int, n_test: int) -> list[dict]:
     return rows
 
 
+def _sim_task(control: str):
+    if control == "joint":
+        from embodiments.sim import household
+
+        return household.make("dishes_in_sink")
+    from recipes import experiment_control as ec  # Cartesian ("ee") control lives in the recipes
+
+    return ec.make_task("dishes_in_sink", control)
+
+
+def _sim_demos(task, control: str, n: int, seed: int) -> list[dict]:
+    """Scripted-expert demos of dishes_in_sink in `control`."""
+    if control == "joint":
+        from embodiments.sim import demos
+
+        return demos.generate("dishes_in_sink", n, seed=seed)
+    from recipes import experiment_control as ec
+
+    return ec.generate_demos(task, n, seed=seed)[0]
+
+
 def sim_compression(n_train: int, n_test: int) -> list[dict]:
     """FAST on the simulator's scripted-expert demos (dishes_in_sink, Panda), normalised and chunked as
-    recipes/experiment_data.py does: chunk-relative joint targets (joint control) or Cartesian steps
-    (ee control), 1 %/99 % quantiles to [-1, 1], 1 s chunks at the robot's control rate."""
-    from pi05.data.episodes import Episode
+    recipes/experiment_data.py does: chunk-relative joint targets (joint control; the gripper stays
+    absolute) or Cartesian steps (ee control), 1 %/99 % quantiles to [-1, 1], 1 s chunks at the
+    robot's control rate. The ee row is left out where recipes.experiment_control is absent."""
+    from pi05.data.episodes import Episode, chunk_actions
     from pi05.data.transforms import compute_stats, quantile_normalize
-    from recipes import experiment_control as ec
-    from recipes.experiment_data import relative_chunks, relative_dims
 
     rows = []
     for control in ("joint", "ee"):
-        task = ec.make_task("dishes_in_sink", control)
+        try:
+            task = _sim_task(control)
+        except ImportError as err:
+            print(f"sim {control} control skipped: {err}")
+            continue
         horizon = round(task.control_hz)
-        rel = relative_dims(task.action_dim, bool(task.robot.holonomic_base), control)
+        rel = np.zeros(task.action_dim, bool)
+        if control == "joint":  # recipes.experiment_data.relative_dims: joints, not base nor gripper
+            rel[:-1] = True
+            rel[:3] &= not task.robot.holonomic_base
 
-        def chunks(n: int, seed: int, task=task, horizon=horizon, rel=rel) -> np.ndarray:
-            eps, _ = ec.generate_demos(task, n, seed=seed)
-            return np.concatenate([relative_chunks(Episode.from_dict(d), horizon, rel) for d in eps])
+        def chunks(n: int, seed: int, task=task, control=control, horizon=horizon, rel=rel) -> np.ndarray:
+            out = []
+            for d in _sim_demos(task, control, n, seed):
+                ep = Episode.from_dict(d)
+                c = np.stack([chunk_actions(ep.actions, t, horizon)[0] for t in range(ep.length)])
+                c[..., rel] -= ep.state[:, None, rel]
+                out.append(c)
+            return np.concatenate(out)
 
         train, test = chunks(n_train, 0), chunks(n_test, 1)
         st = compute_stats([train.reshape(-1, task.action_dim)])
