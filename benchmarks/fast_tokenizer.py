@@ -25,6 +25,7 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy
@@ -190,7 +191,7 @@ def sim_compression(n_train: int, n_test: int) -> list[dict]:
     return rows
 
 
-def _best(f, repeats: int) -> tuple[float, object]:
+def _best(f, repeats: int) -> tuple[float, Any]:
     best, out = float("inf"), None
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -216,6 +217,7 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
         k: float("inf") for k in ("ref_enc", "ref_dec", "cold", "steady", "same", "plain", "dec")
     }
     same = True
+    ref_ids, ref_acts, acts, valid = [], np.zeros(0), np.zeros(0), np.zeros(0, bool)
     for _ in range(repeats):
         ref_ids, ref_acts, re, rd = reference_roundtrip(tok, test)
         t["ref_enc"], t["ref_dec"] = min(t["ref_enc"], re), min(t["ref_dec"], rd)

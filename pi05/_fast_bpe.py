@@ -168,7 +168,7 @@ class CachedBpe:
         c5 = self._class5[f]
         cut = np.empty(f.size, bool)
         cut[0] = True
-        cut[1:] = self._pair_cut[c5[:-1] * 5 + c5[1:]]
+        cut[1:] = self._pair_cut[c5[:-1] * 5 + c5[1:]]  # pyright: ignore[reportOptionalSubscript]
         check = np.zeros(f.size, bool)
         zc = int(cls[self.zero]) if self.zero <= self.max_code else 0
         run = _MIN_ZERO_RUN

@@ -334,7 +334,7 @@ def test_cache_falls_back_when_preconditions_fail(fitted):
     tok = fast.FastTokenizer(
         bpe, scale=10, vocab_size=400, min_token=fitted.min_token, time_horizon=10, action_dim=3
     )
-    assert "add_prefix_space" in tok.bpe_cache.reason
+    assert tok.bpe_cache is not None and "add_prefix_space" in (tok.bpe_cache.reason or "")
     x = smooth_chunks(np.random.default_rng(4), 20, 10, 3)
     x = x[tok.representable_mask(x)]
     codes = tok.quantize(x).reshape(len(x), -1) - tok.min_token
@@ -356,6 +356,7 @@ def test_decode_table_path_equals_byte_path(oracle):
         seqs.append(s)
     fast_acts, fast_valid = tok.decode(seqs, time_horizon=50, action_dim=7)
     assert fast_valid[: len(ids)].all() and not fast_valid[len(ids) : len(ids) + 6].any()
+    assert ORACLE is not None
     slow = fast.load(ORACLE)
     slow._id_whole[:] = False
     slow_acts, slow_valid = slow.decode(seqs, time_horizon=50, action_dim=7)
