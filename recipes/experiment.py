@@ -60,6 +60,10 @@ class Preset:
     eval_split: str = "eval"
     eval_horizon: dict[str, int] = dataclasses.field(default_factory=dict)  # control steps; default: task's
     image_size: int = 32
+    # Panda (ME / CE) control: "ee" (Cartesian grasp-site steps, see recipes.experiment_control) or
+    # "joint" (absolute joint targets); the mobile TIAGo (MM) always uses joint targets.
+    control: str = "ee"
+    task_items: dict[str, int] = dataclasses.field(default_factory=dict)  # per-task item count override
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
     model: ModelSize = dataclasses.field(default_factory=ModelSize)
     max_token_len: int = 96
@@ -92,11 +96,29 @@ class Preset:
                 f"Preset.image_size: expected a multiple of model.patch_size={self.model.patch_size}, "
                 f"got {self.image_size}"
             )
+        if self.control not in ("ee", "joint"):
+            raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
         if not 1 <= self.execute <= self.action_horizon:
             raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
 
     def demos_for(self, task: str) -> int:
         return self.task_demos.get(task, self.demos)
+
+    def control_for(self, kind: str) -> str:
+        return "joint" if kind == "MM" else self.control
+
+    def make_task(self, name: str, **overrides):
+        """The preset's version of a household task: control mode, item count, image size."""
+        from recipes import experiment_control
+
+        kind = dict(self.tasks)[name]
+        return experiment_control.make_task(
+            name,
+            self.control_for(kind),
+            n_items=self.task_items.get(name),
+            image_size=self.image_size,
+            **overrides,
+        )
 
     def scaled(self, steps: float = 1.0, data: float = 1.0) -> Preset:
         """The same run with fewer steps / episodes (CI's shortened main job)."""
@@ -375,14 +397,13 @@ def run(
         trained[v.name] = prev  # type: ignore[assignment]
 
     # 4. evaluation ------------------------------------------------------------------------------
-    from embodiments.sim import household
-    from recipes import evaluate
+    from recipes import evaluate, experiment_control
 
     results: dict[str, dict[str, dict]] = {}
     subtasks: dict[str, list[str]] = {}
     video_path = None
     layout = experiment_train.prompt_layout(p)
-    tasks = {t: household.make(t, split=p.eval_split, image_size=p.image_size) for t in p.eval_tasks}
+    tasks = {t: p.make_task(t, split=p.eval_split) for t in p.eval_tasks}
     for v in variants:
         path = run_dir / "eval" / f"{v.name}.json"
         if path.exists():
@@ -397,9 +418,9 @@ def run(
         res = {}
         for j, (name, task) in enumerate(tasks.items()):
             if v.inference == "random":
-                pol = evaluate.random_policy(task, horizon=p.execute)
+                pol = experiment_control.random_policy(task, horizon=p.execute)
             elif v.inference == "expert":
-                pol = evaluate.expert_policy(task)
+                pol = experiment_control.expert_policy(task)
             else:
                 pol = experiment_eval.VLAPolicy(
                     model,

@@ -39,13 +39,17 @@ ROBOT_KINDS = ("ME", "CE", "MM")
 # -- chunk-relative actions ---------------------------------------------------------------------------
 
 
-def relative_dims(action_dim: int, holonomic: bool) -> np.ndarray:
-    """Mask of the action dims that are joint targets (relative to the state): not base, not gripper."""
-    m = np.ones(action_dim, bool)
-    m[-1] = False
-    if holonomic:
-        m[:3] = False
-    return m
+def relative_dims(action_dim: int, holonomic: bool, control: str = "joint") -> np.ndarray:
+    """Mask of the action dims that are joint targets (relative to the state): not base, not gripper;
+    none under end-effector control (see `recipes.experiment_control.relative_dims`)."""
+    from recipes import experiment_control
+
+    return experiment_control.relative_dims(action_dim, holonomic, control)
+
+
+def info_relative_dims(info: dict) -> np.ndarray:
+    """`relative_dims` of a task entry of the data meta (entries without "control" are joint)."""
+    return relative_dims(info["action_dim"], info["holonomic"], info.get("control", "joint"))
 
 
 def to_absolute(chunk: np.ndarray, state: np.ndarray, rel: np.ndarray) -> np.ndarray:
@@ -178,7 +182,8 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
     import jax
     from tqdm.auto import tqdm
 
-    from embodiments.sim import demos, household
+    from embodiments.sim import household
+    from recipes import experiment_control
 
     data_dir.mkdir(parents=True, exist_ok=True)
     meta_path = data_dir / "meta.json"
@@ -188,12 +193,12 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
         bar.set_postfix(task=task_name)
         if task_name in meta["tasks"]:
             continue
-        task = household.make(task_name, image_size=preset.image_size)
+        control = preset.control_for(kind)
+        task = preset.make_task(task_name)
         seed = preset.seed * 1000 + household.names().index(task_name)
         n = preset.demos_for(task_name)
-        eps = demos.generate(task_name, n, seed=seed, image_size=preset.image_size)
-        keys = jax.random.split(jax.random.key(seed), n)
-        layout, qpos0, _ = jax.tree.map(np.asarray, jax.vmap(task.initial)(keys))
+        eps, initial = experiment_control.generate_demos(task, n, seed=seed)
+        layout, qpos0 = initial.layout, np.asarray(initial.data.qpos)
         episodes, vi, web = [], [], []
         for i, d in enumerate(eps):
             ep = trim_done(Episode.from_dict(d, where=f"{task_name}[{i}]"), keep=preset.keep_done)
@@ -222,6 +227,7 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
             "embodiment": task.robot.name,
             "action_dim": task.action_dim,
             "holonomic": bool(task.robot.holonomic_base),
+            "control": control,
             "episodes": len(episodes),
             "frames": int(sum(e.length for e in episodes)),
             "vi_segments": len(vi),
@@ -274,7 +280,7 @@ def sources(
     """The mixture's sources for the kinds a stage trains on (one per task and kind)."""
     out: list[Source] = []
     for task_name, info in meta["tasks"].items():
-        rel = relative_dims(info["action_dim"], info["holonomic"])
+        rel = info_relative_dims(info)
         demos_dir = EpisodeDir(data_dir / f"{info['kind']}-{task_name}")
         robot = lambda d, target=None, name="", rel=rel: ChunkRelative(
             RobotDataset(d, horizon=horizon, name=name, target=target), rel
@@ -331,7 +337,7 @@ def fit_tokenizers(data_dir: Path, meta: dict, out_dir: Path, *, horizon: int, f
     out_dir.mkdir(parents=True, exist_ok=True)
     by_emb: dict[str, dict[str, list]] = {}
     for task_name, info in meta["tasks"].items():
-        rel = relative_dims(info["action_dim"], info["holonomic"])
+        rel = info_relative_dims(info)
         eps = EpisodeDir(data_dir / f"{info['kind']}-{task_name}")
         acc = by_emb.setdefault(info["embodiment"], {"state": [], "actions": []})
         for i in range(len(eps)):
@@ -344,7 +350,7 @@ def fit_tokenizers(data_dir: Path, meta: dict, out_dir: Path, *, horizon: int, f
     }
     chunks = []
     for task_name, info in meta["tasks"].items():
-        rel = relative_dims(info["action_dim"], info["holonomic"])
+        rel = info_relative_dims(info)
         st = stats[info["embodiment"]]["actions"]
         q01, q99 = np.asarray(st["q01"]), np.asarray(st["q99"])
         eps = EpisodeDir(data_dir / f"{info['kind']}-{task_name}")

@@ -58,7 +58,9 @@ class VLAPolicy:
         st = stats[task.robot.name]
         self.s01, self.s99 = (np.asarray(st["state"][k], np.float32) for k in ("q01", "q99"))
         self.a01, self.a99 = (np.asarray(st["actions"][k], np.float32) for k in ("q01", "q99"))
-        self.rel = experiment_data.relative_dims(task.action_dim, bool(task.robot.holonomic_base))
+        self.rel = experiment_data.relative_dims(
+            task.action_dim, bool(task.robot.holonomic_base), getattr(task, "control", "joint")
+        )
         self.subtasks: list[list[str]] = []
 
     def observation(self, images: dict, state: np.ndarray, prompts: list[str]):

@@ -6,6 +6,11 @@ grasp. It also returns the subtask it is doing (`kind`, `item`), turned into tex
 `subtask_text` ("pick up the red cup", "open the drawer") — the high-level annotation of demos.
 The IK uses the joint axes and anchors of the kinematic chain (`xaxis`, `xanchor`), so the same
 code runs on MJX data and on host copies of C MuJoCo data.
+
+The Panda experts also act in end-effector space (`expert(task, cartesian=True)`): the action is then
+the waypoint itself, the grasp site's target position (world frame) plus the gripper, so a task that
+turns targets into joint targets through `ik` (recipes.experiment_control) replays the joint-space
+expert exactly.
 """
 
 from __future__ import annotations
@@ -44,6 +49,16 @@ def _chain(task: Task):
     return ids, np.asarray(m.jnt_type[ids] == mujoco.mjtJoint.mjJNT_SLIDE)
 
 
+EE_STEP = 0.04  # the largest Cartesian step of the grasp site per control step (m)
+
+
+def ee_step(task: Task, state: State, target: Float[Array, "3"], gain: float = 1.0) -> Float[Array, "3"]:
+    """The Cartesian step towards `target` that `ik` takes: the error, at most EE_STEP * gain long."""
+    err = target - state.data.site_xpos[task.site]
+    step = EE_STEP * gain
+    return err * jnp.minimum(1.0, step / jnp.maximum(jnp.linalg.norm(err), 1e-6))
+
+
 def ik(task: Task, state: State, target: Float[Array, "3"], gain: float = 1.0) -> Float[Array, " j"]:
     """Joint targets (torso + arm) one control step towards `target`, grasp axis pointing down."""
     d = state.data
@@ -55,9 +70,7 @@ def ik(task: Task, state: State, target: Float[Array, "3"], gain: float = 1.0) -
     jp = jnp.where(s, axis, jnp.cross(axis, site - anchor))
     jr = jnp.where(s, 0.0, axis)
     jac = jnp.concatenate([jp, jr], axis=1).T  # (6, j)
-    err = target - site
-    step = 0.04 * gain
-    vp = err * jnp.minimum(1.0, step / jnp.maximum(jnp.linalg.norm(err), 1e-6))
+    vp = ee_step(task, state, target, gain)
     twist = jnp.concatenate([vp, 0.5 * jnp.cross(z, DOWN)])
     jjt = jac @ jac.T + 1e-3 * jnp.eye(6)
     dq = jac.T @ jnp.linalg.solve(jjt, twist)
@@ -97,22 +110,30 @@ def _pick_place(task: Task, state: State, item: Array, goal: Array, clear_z: flo
     return target, grip.astype(jnp.float32), jnp.where(holding, PLACE, PICK)
 
 
-def _arm_action(task: Task, state: State, target, grip):
-    return jnp.concatenate([ik(task, state, target), grip[None]])
+def _arm_action(task: Task, state: State, target, grip, cartesian: bool = False):
+    move = target if cartesian else ik(task, state, target)
+    return jnp.concatenate([move, grip[None]])
 
 
-def dishes_expert(task: household.DishesInSink, state: State):
+def _home(task: Task, state: State, cartesian: bool):
+    """The action once done: back to the home joints, or (Cartesian) stay where the hand is, open."""
+    if cartesian:
+        return jnp.concatenate([state.data.site_xpos[task.site], jnp.zeros(1)])
+    return jnp.concatenate([jnp.asarray(task.home), jnp.zeros(1)])
+
+
+def dishes_expert(task: household.DishesInSink, state: State, cartesian: bool = False):
     done = task.in_goal(state)
     item = jnp.where(state.held >= 0, state.held, jnp.argmin(done)).astype(jnp.int32)
     goal = state.data.xpos[task.fixture_body["sink"]]
     target, grip, kind = _pick_place(task, state, item, goal, task.config.scene.counter_height + 0.3)
     all_done = jnp.all(done)
-    home = jnp.concatenate([jnp.asarray(task.home), jnp.zeros(1)])
-    action = jnp.where(all_done, home, _arm_action(task, state, target, grip))
+    home = _home(task, state, cartesian)
+    action = jnp.where(all_done, home, _arm_action(task, state, target, grip, cartesian))
     return action, jnp.where(all_done, DONE, kind), item
 
 
-def drawer_expert(task: household.ItemsInDrawer, state: State):
+def drawer_expert(task: household.ItemsInDrawer, state: State, cartesian: bool = False):
     d = state.data
     q = task.drawer_q(state)
     inside = jnp.all(task.in_goal(state))
@@ -139,24 +160,26 @@ def drawer_expert(task: household.ItemsInDrawer, state: State):
     target = jnp.where(use_handle, h_target, p_target)
     grip = jnp.where(use_handle, h_grip.astype(jnp.float32), p_grip)
     kind = jnp.where(use_handle, jnp.where(inside, CLOSE, OPEN), jnp.where(state.held >= 0, PLACE, PICK))
-    home = jnp.concatenate([jnp.asarray(task.home), jnp.zeros(1)])
-    action = jnp.where(done, home, _arm_action(task, state, target, grip))
+    home = _home(task, state, cartesian)
+    action = jnp.where(done, home, _arm_action(task, state, target, grip, cartesian))
     return action, jnp.where(done, DONE, kind), jnp.asarray(0, jnp.int32)
 
 
-def language_expert(task: household.LanguageFollowing, state: State):
+def language_expert(task: household.LanguageFollowing, state: State, cartesian: bool = False):
     done = jnp.any(task.in_goal(state) & (jnp.arange(task.n_items) == state.target))
     goal = state.data.xpos[task.fixture_body["sink"]]
     target, grip, kind = _pick_place(task, state, state.target, goal, task.config.scene.counter_height + 0.3)
-    home = jnp.concatenate([jnp.asarray(task.home), jnp.zeros(1)])
-    action = jnp.where(done, home, _arm_action(task, state, target, grip))
+    home = _home(task, state, cartesian)
+    action = jnp.where(done, home, _arm_action(task, state, target, grip, cartesian))
     return action, jnp.where(done, DONE, kind), state.target
 
 
 REACH = 0.45  # base-to-item distance at which TIAGo reaches the floor (found by trying)
 
 
-def laundry_expert(task: household.LaundryInBasket, state: State):
+def laundry_expert(task: household.LaundryInBasket, state: State, cartesian: bool = False):
+    if cartesian:
+        raise ValueError("laundry_expert: cartesian=True is not supported (the TIAGo drives its base)")
     d = state.data
     holding = state.held >= 0
     done = jnp.all(task.in_goal(state))
@@ -190,6 +213,8 @@ EXPERTS = {
 }
 
 
-def expert(task: Task):
-    """The scripted expert of a task: `state -> (action, subtask kind, subtask item)`."""
-    return lenient(lambda state: EXPERTS[task.config.name](task, state))
+def expert(task: Task, cartesian: bool = False):
+    """The scripted expert of a task: `state -> (action, subtask kind, subtask item)`; `cartesian`
+    (Panda tasks): the action is `[grasp-site target xyz (m, world frame), gripper]` instead of
+    joint targets."""
+    return lenient(lambda state: EXPERTS[task.config.name](task, state, cartesian))

@@ -1,0 +1,175 @@
+"""End-effector control for the main job's Panda tasks, and the demos / baselines that go with it.
+
+Why: with joint targets a tiny model must learn the Panda's inverse kinematics from 32 px images and
+a coarsely binned joint state, and in the measured runs it reached within 2 cm (xy) of the items
+but stayed 4-40 cm too high: the hand's height is a function of seven joints. In end-effector
+control the state is the grasp site's position (its height is read directly) and the action is the
+site's target position (absolute, world frame) plus the gripper; every control step the simulator
+moves towards it with the scripted experts' damped least-squares step (`experts.ik`: at most 4 cm,
+grasp axis down, null space towards the home posture), so the same expert, acting in targets
+(`experts.expert(cartesian=True)`), replays its joint-space demos exactly. A target is constant
+while the hand travels to it (the item's position, the point above the sink), which per-step
+Cartesian steps are not (measured: per-step steps did not help, see the README).
+
+- `make_task(name, control, ...)`: the household task, as is (``joint``) or end-effector controlled
+  (``ee``: action ``[x, y, z, gripper]``, the grasp site's target; state ``[x, y, z, gripper]`` of
+  the grasp site, both in the robot base frame, which is the world frame of the static Panda);
+- `generate_demos`: scripted-expert episodes in the task's control mode; for `language_following`
+  the training demos name a uniformly random item (the eval scenes name the farthest one: a model
+  that learnt "take the farthest" from the demos would follow by a shortcut, not by the prompt);
+- `random_policy` / `expert_policy` in the task's control mode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from embodiments.sim import experts, host, household
+from embodiments.sim.tasks import State, Task, lenient
+
+CONTROLS = ("joint", "ee")
+# The box the Panda's grasp site visits in the demos (1 % / 99 % quantiles, rounded out): counter,
+# sink and drawer; the random policy's targets are uniform in it.
+WORKSPACE = ((0.25, -0.5, 0.4), (0.7, 0.5, 0.95))
+
+
+class _EndEffector:
+    """Mixin over a Panda task: grasp-site targets in, grasp-site position out."""
+
+    control = "ee"
+
+    @property
+    def action_dim(self) -> int:
+        return 4
+
+    @lenient
+    def decide(self, state: State, action: Float[Array, " a"]):
+        if action.shape != (4,):
+            raise ValueError(f"action: expected shape (4,) (x, y, z, gripper), got {action.shape}")
+        # NaN targets give NaN joint targets, which the base class holds and counts.
+        joints = experts.ik(self, state, action[:3])  # type: ignore[arg-type]
+        return self.joint_view.decide(state, jnp.concatenate([joints, action[3:]]))  # type: ignore[attr-defined]
+
+    @lenient
+    def proprio(self, state: State) -> Float[Array, " s"]:
+        d = state.data
+        grip = 1.0 - d.qpos[self.finger_qadr[:1]] / self.robot.gripper_open  # type: ignore[attr-defined]
+        return jnp.concatenate([d.site_xpos[self.site], grip])  # type: ignore[attr-defined]
+
+
+def make_task(name: str, control: str = "joint", *, n_items: int | None = None, **overrides) -> Task:
+    """`household.make(name, **overrides)`, end-effector controlled when `control == "ee"`;
+    `n_items` replaces the scene's item count (a simpler scene)."""
+    if control not in CONTROLS:
+        raise ValueError(f"control: expected one of {CONTROLS}, got {control!r}")
+    if n_items is not None:
+        scene_cfg = household.config(name).scene
+        overrides["scene"] = dataclasses.replace(scene_cfg, n_items=n_items)
+    task = household.make(name, **overrides)
+    if control == "joint":
+        return task
+    if task.robot.holonomic_base:
+        raise ValueError(f"control 'ee': task {name!r} runs the mobile {task.robot.name}; only static arms")
+    cls = type(f"EndEffector{type(task).__name__}", (_EndEffector, type(task)), {})
+    ee = cls.__new__(cls)
+    ee.__dict__ = task.__dict__
+    # The joint-controlled task sharing the same models and fields: its `decide` (grasp assist,
+    # NaN guard, ctrl) takes the joint targets that the Cartesian step was turned into.
+    ee.joint_view = task
+    return ee
+
+
+def control_of(task: Task) -> str:
+    return getattr(task, "control", "joint")
+
+
+def relative_dims(action_dim: int, holonomic: bool, control: str = "joint") -> np.ndarray:
+    """Mask of the action dims trained relative to the chunk's first state (openpi's DeltaActions):
+    the joint targets (not base velocities, not the gripper); none in ``ee`` control, whose
+    targets are absolute positions in the base frame (an item does not move with the hand)."""
+    m = np.zeros(action_dim, bool)
+    if control == "ee":
+        return m
+    m[:-1] = True
+    if holonomic:
+        m[:3] = False
+    return m
+
+
+def generate_demos(
+    task: Task, n: int, *, seed: int, random_target: bool | None = None
+) -> tuple[list[dict], State]:
+    """`n` scripted-expert episodes (numpy dicts as `embodiments.sim.demos.generate`) in the task's
+    control mode, and the initial states. `random_target` (default: for `language_following` on the
+    train split) names a uniformly random item instead of the farthest."""
+    cartesian = control_of(task) == "ee"
+    sim = host.HostSim(task)
+    expert = jax.jit(jax.vmap(experts.expert(task, cartesian=cartesian)))
+    observe = jax.jit(jax.vmap(task.observe))
+    state = sim.reset(jax.random.split(jax.random.key(seed), n))
+    if random_target is None:
+        random_target = task.config.name == "language_following" and task.config.split == "train"
+    if random_target:
+        rng = np.random.default_rng(seed)
+        state = dataclasses.replace(state, target=rng.integers(0, task.n_items, n).astype(np.int32))
+    initial = state
+    frames, states, actions, kinds, items = [], [], [], [], []
+    for _ in range(task.config.horizon):
+        obs = jax.tree.map(np.asarray, observe(state))
+        action, kind, item = jax.tree.map(np.asarray, expert(state))
+        frames.append({k: ((v + 1.0) * 127.5).round().astype(np.uint8) for k, v in obs["images"].items()})
+        states.append(obs["state"])
+        actions.append(action)
+        kinds.append(kind)
+        items.append(item)
+        state = sim.step(state, action)
+    rubric = jax.tree.map(np.asarray, jax.vmap(task.rubric)(state))
+    episodes = []
+    for i in range(n):
+        layout = jax.tree.map(lambda x, i=i: x[i], state.layout)
+        episodes.append(
+            {
+                "images": {c: np.stack([f[c][i] for f in frames]) for c in task.cameras},
+                "state": np.stack([s[i] for s in states]),
+                "actions": np.stack([a[i] for a in actions]),
+                "prompt": task.prompt(layout, int(state.target[i])),
+                "subtask": [
+                    experts.subtask_text(task, k[i], it[i], layout)
+                    for k, it in zip(kinds, items, strict=True)
+                ],
+                "embodiment": task.robot.name,
+                "points": float(rubric["points"][i]),
+                "max_points": float(rubric["max_points"][i]),
+                "success": bool(rubric["success"][i]),
+            }
+        )
+    return episodes, initial
+
+
+def random_policy(task: Task, horizon: int = 1):
+    """Uniform actions in the task's control mode: joint targets in the joint range (and base
+    velocity), or grasp-site targets in `WORKSPACE`; the gripper uniform in [0, 1]."""
+    if control_of(task) == "joint":
+        from recipes import evaluate
+
+        return evaluate.random_policy(task, horizon=horizon)
+    lo = np.array([*WORKSPACE[0], 0.0], np.float32)
+    hi = np.array([*WORKSPACE[1], 1.0], np.float32)
+
+    def policy(obs, key):
+        b = obs["state"].shape[0]
+        return jax.random.uniform(key, (b, horizon, 4), minval=lo, maxval=hi)
+
+    return policy
+
+
+def expert_policy(task: Task):
+    """The scripted expert (privileged state) as a policy in the task's control mode, chunk length 1."""
+    ex = experts.expert(task, cartesian=control_of(task) == "ee")
+    fn = jax.jit(lambda state: jax.vmap(ex)(state)[0][:, None, :])
+    return lambda obs, key: fn(obs["sim"])

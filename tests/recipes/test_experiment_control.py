@@ -1,0 +1,64 @@
+"""End-effector control of the main job's Panda tasks: same expert, Cartesian in, Cartesian out."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from embodiments.sim import experts, host
+from recipes import experiment_control
+
+
+def test_ee_task_shapes_state_and_masks():
+    task = experiment_control.make_task("dishes_in_sink", "ee", image_size=16)
+    assert task.action_dim == 4 and experiment_control.control_of(task) == "ee"
+    sim = host.HostSim(task)
+    state = sim.reset(jax.random.split(jax.random.key(0), 2))
+    s = np.asarray(jax.vmap(task.proprio)(state))
+    site = np.asarray(state.data.site_xpos)[:, task.site]
+    np.testing.assert_allclose(s[:, :3], site, atol=1e-6)  # the state is the grasp site, xyz
+    assert not experiment_control.relative_dims(4, False, "ee").any()
+    assert experiment_control.relative_dims(8, False).tolist() == [True] * 7 + [False]
+    with pytest.raises(ValueError, match="shape"):
+        task.decide(jax.tree.map(lambda x: x[0], state), np.zeros(8, np.float32))
+    one = experiment_control.make_task("dishes_in_sink", "ee", n_items=1, image_size=8)
+    assert one.n_items == 1 and one.max_points == 2
+    with pytest.raises(ValueError, match="only static arms"):
+        experiment_control.make_task("laundry_in_basket", "ee")
+    with pytest.raises(ValueError, match="control"):
+        experiment_control.make_task("dishes_in_sink", "velocity")
+
+
+def test_cartesian_steps_move_the_hand_and_replay_the_joint_expert():
+    joint = experiment_control.make_task("language_following", "joint", image_size=16)
+    ee = experiment_control.make_task("language_following", "ee", image_size=16)
+    keys = jax.random.split(jax.random.key(1), 2)
+    sj, se = host.HostSim(joint), host.HostSim(ee)
+    state_j, state_e = sj.reset(keys), se.reset(keys)
+    ex_j = jax.jit(jax.vmap(experts.expert(joint)))
+    ex_e = jax.jit(jax.vmap(experts.expert(ee, cartesian=True)))
+    ec_lo, ec_hi = (np.asarray(w) for w in experiment_control.WORKSPACE)
+    for _ in range(6):
+        a_e = np.asarray(ex_e(state_e)[0])
+        assert a_e.shape == (2, 4) and np.all((a_e[:, :3] > ec_lo) & (a_e[:, :3] < ec_hi))
+        state_j = sj.step(state_j, np.asarray(ex_j(state_j)[0]))
+        state_e = se.step(state_e, a_e)
+    np.testing.assert_allclose(state_e.data.qpos, state_j.data.qpos, atol=1e-4)
+    # A target above the hand raises it.
+    z0 = state_e.data.site_xpos[:, ee.site, 2].copy()
+    up = np.concatenate([state_e.data.site_xpos[:, ee.site] + [0, 0, 0.1], np.zeros((2, 1))], 1)
+    for _ in range(3):
+        state_e = se.step(state_e, up.astype(np.float32))
+    assert np.all(state_e.data.site_xpos[:, ee.site, 2] > z0 + 0.02)
+
+
+def test_demos_name_random_items_in_training_and_random_policy_shapes():
+    task = experiment_control.make_task("language_following", "ee", image_size=8, horizon=1)
+    _, initial = experiment_control.generate_demos(task, 12, seed=0)
+    farthest = np.argmax(np.linalg.norm(initial.data.xpos[:, task.item_body, :2], axis=-1), axis=-1)
+    assert np.any(initial.target != farthest) and len(set(initial.target.tolist())) > 1
+    pol = experiment_control.random_policy(task, horizon=3)
+    a = np.asarray(pol({"state": np.zeros((2, 4))}, jax.random.key(0)))
+    lo, hi = (np.asarray(w) for w in experiment_control.WORKSPACE)
+    assert a.shape == (2, 3, 4) and np.all((a[..., :3] >= lo) & (a[..., :3] <= hi))
