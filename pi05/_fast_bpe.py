@@ -30,6 +30,7 @@ tokenizer's JSON; if one fails, `reason` says which and every string goes to `to
 from __future__ import annotations
 
 import json
+import threading
 
 import numpy as np
 import tokenizers
@@ -83,6 +84,9 @@ class CachedBpe:
             self.reason = self._build_merges(cfg["model"])
         self._classes: np.ndarray | None = None
         self._pair_cut: np.ndarray | None = None
+        # The cache's arrays are replaced piecewise while a block is encoded; data loaders encode from
+        # several threads, so every read-modify-write of the cache holds this lock.
+        self._lock = threading.RLock()
         self.clear()
 
     def _build_merges(self, model: dict) -> str | None:
@@ -117,6 +121,10 @@ class CachedBpe:
 
     def clear(self) -> None:
         """Forget every cached piece (ids are unaffected; only speed is)."""
+        with self._lock:
+            self._clear()
+
+    def _clear(self) -> None:
         self._keys = np.zeros(0, np.uint64)  # sorted packed keys of short pieces
         self._key_entry = np.zeros(0, np.int64)
         self._str_entry: dict[str, int] = {}  # pieces too long to pack
@@ -195,12 +203,13 @@ class CachedBpe:
         b, n = v.shape
         if self.reason is not None or n < 2:
             return self._encode_strings([_text(r) for r in v])
-        if self.num_entries > _MAX_ENTRIES:
-            self.clear()
         v = np.ascontiguousarray(v, dtype=np.int32)
-        # Blocks of rows keep the temporaries in cache and out of fresh pages.
-        step = max(1, _BLOCK_CODES // n)
-        return [ids for s in range(0, b, step) for ids in self._encode_block(v[s : s + step])]
+        with self._lock:
+            if self.num_entries > _MAX_ENTRIES:
+                self._clear()
+            # Blocks of rows keep the temporaries in cache and out of fresh pages.
+            step = max(1, _BLOCK_CODES // n)
+            return [ids for s in range(0, b, step) for ids in self._encode_block(v[s : s + step])]
 
     def _encode_block(self, v: np.ndarray) -> list[list[int]]:
         b, n = v.shape

@@ -301,6 +301,19 @@ def test_cache_is_exact_and_stable(long_fitted):
     assert tok.encode(x[5:9]) == want[5:9]
 
 
+def test_cache_is_thread_safe(long_fitted):
+    """Data loaders encode from several threads at once (a race here once crashed training)."""
+    import concurrent.futures
+
+    tok = fast.fit(smooth_chunks(np.random.default_rng(2), 300, 40, 4), vocab_size=600, scale=10)
+    plain = fast.FastTokenizer(tok.bpe, scale=10, vocab_size=600, min_token=tok.min_token, cache=False)
+    parts = [smooth_chunks(np.random.default_rng(10 + i), 120, 40, 4) for i in range(8)]
+    parts = [x[tok.representable_mask(x)] for x in parts]
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(tok.encode, parts))
+    assert got == [plain.encode(x) for x in parts]
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_cache_matches_tokenizers_on_any_codes(long_fitted, data):
