@@ -77,6 +77,25 @@ def reference_roundtrip(
     return ids, np.stack(out), t1 - t0, t2 - t1
 
 
+def _measure(train: np.ndarray, test: np.ndarray, naive: int) -> dict:
+    """FAST fitted on `train`, measured on held-out `test`: tokens per chunk vs `naive`, round-trip error."""
+    tok = fast.fit(train, vocab_size=1024, scale=10)
+    ok = tok.representable_mask(test)
+    ids = tok.encode(test, on_unrepresentable="clip")
+    dec, valid = tok.decode(ids)
+    n_tok = np.array([len(i) for i in ids])
+    return {
+        "naive_tokens": naive,
+        "fast_tokens_mean": float(n_tok.mean()),
+        "fast_tokens_p95": float(np.percentile(n_tok, 95)),
+        "compression": float(naive / n_tok.mean()),
+        "rmse": float(np.sqrt(np.mean((dec[ok] - test[ok]) ** 2))),
+        "max_abs_err": float(np.abs(dec[ok] - test[ok]).max()),
+        "heldout_representable": float(ok.mean()),
+        "decoded_valid": float(valid.mean()),
+    }
+
+
 def compression(rng, n_train: int, n_test: int) -> list[dict]:
     rows = []
     for hz in (15, 50):
@@ -85,27 +104,7 @@ def compression(rng, n_train: int, n_test: int) -> list[dict]:
                 smooth_trajectories(rng, n_train, hz, dim),
                 smooth_trajectories(rng, n_test, hz, dim),
             )
-            tok = fast.fit(train, vocab_size=1024, scale=10)
-            ok = tok.representable_mask(test)
-            ids = tok.encode(test, on_unrepresentable="clip")
-            dec, valid = tok.decode(ids)
-            n_tok = np.array([len(i) for i in ids])
-            naive = hz * dim
-            rows.append(
-                {
-                    "hz": hz,
-                    "action_dim": dim,
-                    "time_horizon": hz,
-                    "naive_tokens": naive,
-                    "fast_tokens_mean": float(n_tok.mean()),
-                    "fast_tokens_p95": float(np.percentile(n_tok, 95)),
-                    "compression": float(naive / n_tok.mean()),
-                    "rmse": float(np.sqrt(np.mean((dec[ok] - test[ok]) ** 2))),
-                    "max_abs_err": float(np.abs(dec[ok] - test[ok]).max()),
-                    "heldout_representable": float(ok.mean()),
-                    "decoded_valid": float(valid.mean()),
-                }
-            )
+            rows.append({"hz": hz, "action_dim": dim, "time_horizon": hz, **_measure(train, test, hz * dim)})
     return rows
 
 
@@ -164,12 +163,6 @@ def sim_compression(n_train: int, n_test: int) -> list[dict]:
         st = compute_stats([train.reshape(-1, task.action_dim)])
         q01, q99 = np.asarray(st["q01"]), np.asarray(st["q99"])
         train, test = quantile_normalize(train, q01, q99), quantile_normalize(test, q01, q99)
-        tok = fast.fit(train, vocab_size=1024, scale=10)
-        ok = tok.representable_mask(test)
-        ids = tok.encode(test, on_unrepresentable="clip")
-        dec, valid = tok.decode(ids)
-        n_tok = np.array([len(i) for i in ids])
-        naive = horizon * task.action_dim
         rows.append(
             {
                 "source": f"sim dishes_in_sink, {control} control, {n_train} train / {n_test} test demos",
@@ -178,14 +171,7 @@ def sim_compression(n_train: int, n_test: int) -> list[dict]:
                 "time_horizon": horizon,
                 "train_chunks": len(train),
                 "test_chunks": len(test),
-                "naive_tokens": naive,
-                "fast_tokens_mean": float(n_tok.mean()),
-                "fast_tokens_p95": float(np.percentile(n_tok, 95)),
-                "compression": float(naive / n_tok.mean()),
-                "rmse": float(np.sqrt(np.mean((dec[ok] - test[ok]) ** 2))),
-                "max_abs_err": float(np.abs(dec[ok] - test[ok]).max()),
-                "heldout_representable": float(ok.mean()),
-                "decoded_valid": float(valid.mean()),
+                **_measure(train, test, horizon * task.action_dim),
             }
         )
     return rows
