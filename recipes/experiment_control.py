@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from embodiments.sim import experts, host, household
+from embodiments.sim import demos, experts, household
 from embodiments.sim.tasks import State, Task, lenient
 
 CONTROLS = ("joint", "ee")
@@ -108,47 +108,11 @@ def generate_demos(
     control mode, and the initial states. `random_target` (default: for `language_following` on the
     train split) names a uniformly random item instead of the farthest."""
     cartesian = control_of(task) == "ee"
-    sim = host.HostSim(task)
-    expert = jax.jit(jax.vmap(experts.expert(task, cartesian=cartesian)))
-    observe = jax.jit(jax.vmap(task.observe))
-    state = sim.reset(jax.random.split(jax.random.key(seed), n))
     if random_target is None:
         random_target = task.config.name == "language_following" and task.config.split == "train"
-    if random_target:
-        rng = np.random.default_rng(seed)
-        state = dataclasses.replace(state, target=rng.integers(0, task.n_items, n).astype(np.int32))
-    initial = state
-    frames, states, actions, kinds, items = [], [], [], [], []
-    for _ in range(task.config.horizon):
-        obs = jax.tree.map(np.asarray, observe(state))
-        action, kind, item = jax.tree.map(np.asarray, expert(state))
-        frames.append({k: ((v + 1.0) * 127.5).round().astype(np.uint8) for k, v in obs["images"].items()})
-        states.append(obs["state"])
-        actions.append(action)
-        kinds.append(kind)
-        items.append(item)
-        state = sim.step(state, action)
-    rubric = jax.tree.map(np.asarray, jax.vmap(task.rubric)(state))
-    episodes = []
-    for i in range(n):
-        layout = jax.tree.map(lambda x, i=i: x[i], state.layout)
-        episodes.append(
-            {
-                "images": {c: np.stack([f[c][i] for f in frames]) for c in task.cameras},
-                "state": np.stack([s[i] for s in states]),
-                "actions": np.stack([a[i] for a in actions]),
-                "prompt": task.prompt(layout, int(state.target[i])),
-                "subtask": [
-                    experts.subtask_text(task, k[i], it[i], layout)
-                    for k, it in zip(kinds, items, strict=True)
-                ],
-                "embodiment": task.robot.name,
-                "points": float(rubric["points"][i]),
-                "max_points": float(rubric["max_points"][i]),
-                "success": bool(rubric["success"][i]),
-            }
-        )
-    return episodes, initial
+    target = np.random.default_rng(seed).integers(0, task.n_items, n) if random_target else None
+    expert = experts.expert(task, cartesian=cartesian)
+    return demos.rollout(task, n, seed=seed, expert=expert, target=target)
 
 
 def random_policy(task: Task, horizon: int = 1):

@@ -6,29 +6,54 @@ expert are the same JAX functions the MJX loop uses.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
+
 import jax
 import numpy as np
+from jaxtyping import Array
 
 from embodiments.sim import experts, host, household
+from embodiments.sim.tasks import State, Task
 
 
 def generate(
     task_name: str, n: int, *, seed: int = 0, split: str = "train", image_size: int = 32
 ) -> list[dict]:
-    """`n` expert episodes as numpy dicts.
+    """`n` joint-space expert episodes of the named household task as numpy dicts (`rollout`)."""
+    task = household.make(task_name, split=split, image_size=image_size)
+    return rollout(task, n, seed=seed, expert=experts.expert(task))[0]
 
+
+def rollout(
+    task: Task,
+    n: int,
+    *,
+    seed: int,
+    expert: Callable[[State], tuple[Array, Array, Array]],
+    target: np.ndarray | None = None,
+) -> tuple[list[dict], State]:
+    """`n` episodes of `expert` (one state -> action, subtask kind, item) and the initial states.
+
+    The expert is a parameter because callers act in different control modes (the main job's
+    end-effector Panda acts in grasp-site targets); `target` [n] replaces the named item of each
+    scene (the main job names a random one in its `language_following` demos).
     Each episode: `images` {camera: uint8 [T, H, W, 3]}, `state` [T, S], `actions` [T, A], `prompt`,
     `subtask` (T strings), `embodiment`, `points`, `max_points`, `success`.
     """
-    task = household.make(task_name, split=split, image_size=image_size)
     sim = host.HostSim(task)
-    expert = jax.jit(jax.vmap(experts.expert(task)))
+    act = jax.jit(jax.vmap(expert))
     observe = jax.jit(jax.vmap(task.observe))
     state = sim.reset(jax.random.split(jax.random.key(seed), n))
+    if target is not None:
+        if target.shape != (n,):
+            raise ValueError(f"rollout target: expected shape ({n},), got {target.shape}")
+        state = dataclasses.replace(state, target=np.asarray(target, np.int32))
+    initial = state
     frames, states, actions, kinds, items = [], [], [], [], []
     for _ in range(task.config.horizon):
         obs = jax.tree.map(np.asarray, observe(state))
-        action, kind, item = jax.tree.map(np.asarray, expert(state))
+        action, kind, item = jax.tree.map(np.asarray, act(state))
         frames.append({k: ((v + 1.0) * 127.5).round().astype(np.uint8) for k, v in obs["images"].items()})
         states.append(obs["state"])
         actions.append(action)
@@ -55,4 +80,4 @@ def generate(
                 "success": bool(rubric["success"][i]),
             }
         )
-    return episodes
+    return episodes, initial
