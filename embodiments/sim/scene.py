@@ -126,8 +126,13 @@ def build(config: SceneConfig) -> mujoco.MjModel:
         spec.body(robot.root_body).pos = [0, 0, h]
         world.add_camera(name="overview", pos=[1.6, -1.2, h + 1.1], xyaxes=[0.6, 0.8, 0, -0.35, 0.27, 0.9])
     if robot.base_camera_mount is None:  # the record's external camera: fixed in the world
+        # Framed on the counter's item slots and the sink (x 0.3-0.75, y -0.45-0.17), looking 60 deg
+        # down: at 32 px an item is 4-7 px (the wider 60 deg view from 1.35 m made it a 2-3 px blob).
         world.add_camera(
-            name=robot.base_camera, pos=[1.35, 0, h + 0.75], xyaxes=[0, 1, 0, -0.6, 0, 0.8], fovy=60
+            name=robot.base_camera,
+            pos=[0.88, -0.14, h + 0.69],
+            xyaxes=[0, 1, 0, -0.866, 0, 0.5],
+            fovy=42,
         )
     if config.counter:
         counter = world.add_body(name="counter", pos=[0.6, 0, h])
