@@ -26,7 +26,7 @@ from pi05.vla import (
     VLA,
     Observation,
     _streams,
-    expert_velocity,
+    cached_velocity,
     flow_modulations,
     initial_noise,
     prefill,
@@ -137,11 +137,7 @@ def infer(
         [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
     )
 
-    def velocity(x, t, mod=None):
-        return expert_velocity(
-            model, obs, gen.cache, visible, gen.next_position, x, jnp.broadcast_to(t, (b,)), mod
-        )
-
+    velocity = cached_velocity(model, obs, gen.cache, visible, gen.next_position)
     mods = flow_modulations(model, b, num_steps)
     actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)
     return Inferred(gen.tokens, gen.lengths, actions)

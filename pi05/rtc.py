@@ -33,7 +33,6 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from pi05 import flow
@@ -157,19 +156,9 @@ def sample_actions(
     if prev.shape != shape:
         raise ValueError(f"prev: expected shape {shape} (batch, horizon, action_dim), got {prev.shape}")
     _check_window(delay, overlap, cfg.action_horizon)
-    if noise is None:
-        if key is None:
-            raise ValueError("rtc.sample_actions: pass `key` or `noise`")
-        noise = jr.normal(key, shape, jnp.float32)
-    if noise.shape != shape:
-        raise ValueError(f"noise: expected shape {shape}, got {noise.shape}")
+    noise = _vla.initial_noise(model, obs.batch_size, key, noise, "rtc.sample_actions")
     prefix, _, cache = _vla.prefill(model, obs)
-    visible, start = prefix.expert_mask, prefix.expert_start
-    b = obs.batch_size
-
-    def velocity(x, t):
-        return _vla.expert_velocity(model, obs, cache, visible, start, x, jnp.broadcast_to(t, (b,)))
-
+    velocity = _vla.cached_velocity(model, obs, cache, prefix.expert_mask, prefix.expert_start)
     prev = prev.astype(jnp.float32)
     weights = soft_mask(cfg.action_horizon, delay, overlap)
     x = guided_integrate(velocity, noise, prev, weights, beta=beta, num_steps=num_steps, dim_mask=dim_mask)

@@ -492,6 +492,19 @@ def initial_noise(model: VLA, b: int, key: PRNGKeyArray | None, noise: Array | N
     return noise
 
 
+def cached_velocity(
+    model: VLA, obs: Observation, cache: KVCache, visible: Bool[Array, "b s"], start: Int[Array, " b"]
+):
+    """`v(x, t, modulation=None)` of the expert over a fixed prefix cache: the flow loop's velocity field
+    (`t` a scalar time, broadcast over the batch; `modulation` from `flow_modulations`)."""
+    b = obs.batch_size
+
+    def velocity(x, t, modulation: StreamModulation | None = None):
+        return expert_velocity(model, obs, cache, visible, start, x, jnp.broadcast_to(t, (b,)), modulation)
+
+    return velocity
+
+
 def flow_modulations(model: VLA, batch: int, num_steps: int) -> StreamModulation | None:
     """The expert's adaRMS modulations at every Euler time, stacked on a leading step axis (None for π0).
 
@@ -526,10 +539,6 @@ def sample_actions(
     b = obs.batch_size
     noise = initial_noise(model, b, key, noise, "sample_actions")
     prefix, _, cache = prefill(model, obs)
-    visible, start = prefix.expert_mask, prefix.expert_start
-
-    def velocity(x, t, mod=None):
-        return expert_velocity(model, obs, cache, visible, start, x, jnp.broadcast_to(t, (b,)), mod)
-
+    velocity = cached_velocity(model, obs, cache, prefix.expert_mask, prefix.expert_start)
     mods = flow_modulations(model, b, num_steps)
     return flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)
