@@ -17,6 +17,7 @@ a bar chart and a video of a few episodes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -85,6 +86,13 @@ def _obs(task, state, prompts):
     return {**obs, "prompt": prompts, "sim": state}
 
 
+@functools.lru_cache(maxsize=16)
+def _host_fns(task: Task) -> tuple[Callable, Callable]:
+    """The host backend's jitted batch observation and rubric, compiled once per task object (the
+    evaluator runs the same task for every variant and latency mode)."""
+    return jax.jit(jax.vmap(task.observe)), jax.jit(jax.vmap(task.rubric))
+
+
 def run(
     config: EvalConfig, policy: Callable, tokenize: Callable | None = None, task: Task | None = None
 ) -> dict:
@@ -130,7 +138,7 @@ def run(
     else:
         sim = host.HostSim(task)
         state = sim.reset(keys)
-        obs_fn = jax.jit(lambda s: jax.vmap(task.observe)(s))
+        obs_fn, rubric_fn = _host_fns(task)
         qpos = []
         for c in range(n_chunks):
             obs = {**obs_fn(state), "prompt": tokens, "sim": state}
@@ -140,7 +148,7 @@ def run(
                 state = sim.step(state, chunk[:, j])
                 qpos.append(state.data.qpos[:v])
         qpos = np.stack(qpos)
-        rubric = jax.jit(jax.vmap(task.rubric))(state)
+        rubric = rubric_fn(state)
     state = jax.tree.map(np.asarray, state)
     bad = np.nonzero(state.nan_actions > 0)[0]
     if bad.size:
