@@ -36,7 +36,9 @@ import numpy as np
 import tokenizers
 from jaxtyping import Bool, Float, Int
 
-from pi05._fast_bpe import CachedBpe, _ranges
+from pi05._fast_arrays import ranges as _ranges
+from pi05._fast_bpe import CachedBpe
+from pi05._fast_bpe import byte_level_tables as _byte_level_tables
 
 __all__ = [
     "FastDecodeError",
@@ -72,24 +74,6 @@ def dct_matrix(n: int) -> np.ndarray:
     c[0] *= np.sqrt(0.5)
     c.setflags(write=False)
     return c
-
-
-@functools.lru_cache(maxsize=1)
-def _byte_level_tables() -> tuple[dict[str, int], np.ndarray]:
-    """GPT-2 byte <-> symbol map of the ByteLevel pre-tokenizer: (symbol -> byte, byte -> code point).
-
-    Printable Latin-1 bytes stand for themselves; the other 68 bytes take code points 256, 257, ... in
-    byte order. Checked against `tokenizers`' own alphabet so a library change cannot go unnoticed.
-    """
-    keep = [*range(0x21, 0x7F), *range(0xA1, 0xAD), *range(0xAE, 0x100)]
-    byte_to_cp = np.zeros(256, dtype=np.int64)
-    byte_to_cp[keep] = keep
-    others = [b for b in range(256) if b not in set(keep)]
-    byte_to_cp[others] = 256 + np.arange(len(others))
-    char_to_byte = {chr(int(cp)): b for b, cp in enumerate(byte_to_cp)}
-    if set(char_to_byte) != set(tokenizers.pre_tokenizers.ByteLevel.alphabet()):
-        raise RuntimeError("tokenizers' ByteLevel alphabet differs from the GPT-2 byte map")
-    return char_to_byte, byte_to_cp
 
 
 def _utf8_bytes(cp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -340,6 +340,55 @@ def test_cache_matches_tokenizers_on_oracle_codes(oracle, data):
     assert tok.bpe_cache.encode(codes) == _plain_ids(tok, codes)
 
 
+@pytest.fixture(scope="module")
+def wide_fitted():
+    """Shifted chunks: the zero coefficient is ')' (other class) and codes reach 2-byte UTF-8."""
+    x = smooth_chunks(np.random.default_rng(2), 300, 40, 4)
+    x[:, :, :2] += 2.5
+    return fast.fit(x, vocab_size=800, scale=10)
+
+
+def _near_zero_rows(seed, p_zero, near, zero, n_rows=4, length=200):
+    """Rows like the dense middle of a smooth chunk: short zero runs between codes next to zero, where
+    merges cross most cuts and the repair windows grow. (Built from a drawn seed: drawing each code
+    through hypothesis makes examples too large for it.)"""
+    rng = np.random.default_rng(seed)
+    return np.where(rng.random((n_rows, length)) < p_zero, zero, rng.choice(np.array(near), (n_rows, length)))
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), p_zero=st.floats(0.2, 0.9), wide=st.booleans())
+def test_cache_matches_tokenizers_near_zero(long_fitted, wide_fitted, seed, p_zero, wide):
+    tok = wide_fitted if wide else long_fitted
+    zero = -tok.min_token
+    near = [c for c in range(max(0, zero - 8), zero + 9) if tok.representable[c]]
+    if wide:  # 2-byte UTF-8 codes of the other class, next to 1-byte ones
+        near += [c for c in (0xD7, 0xF7, 0xA7, 0xB6) if tok.representable[c]]
+    codes = _near_zero_rows(seed, p_zero, near, zero)
+    tok.bpe_cache.clear()  # cold: every window goes through tokenizers
+    assert tok.bpe_cache.encode(codes) == _plain_ids(tok, codes)
+    assert tok.bpe_cache.encode(codes[::-1]) == _plain_ids(tok, codes[::-1])  # warm
+
+
+def test_exactness_tests_catch_a_broken_cut_rule(long_fitted, monkeypatch):
+    """The checks are what make the ids exact: a cache that trusts every cut (no merge-crossing
+    check) gives other ids on smooth chunks and on near-zero rows, so the tests above would fail."""
+    from pi05._fast_bpe import CachedBpe
+
+    tok = long_fitted
+    zero = -tok.min_token
+    cache = CachedBpe(tok.bpe, zero=zero, max_code=tok.max_value)
+    monkeypatch.setattr(cache, "_compatible", lambda a, b: np.ones(a.size, bool))
+    x = smooth_chunks(np.random.default_rng(3), 200, 40, 4)
+    codes = tok.quantize(x[tok.representable_mask(x)]).reshape(-1, 160) - tok.min_token
+    assert cache.encode(codes) != _plain_ids(tok, codes)
+    near = [c for c in range(zero - 4, zero + 5) if tok.representable[c]]
+    rows = _near_zero_rows(0, 0.6, near, zero, n_rows=20)
+    assert cache.encode(rows) != _plain_ids(tok, rows)
+    monkeypatch.undo()
+    assert cache.encode(rows) == _plain_ids(tok, rows)
+
+
 def test_cache_falls_back_when_preconditions_fail(fitted):
     cfg = json.loads(fitted.bpe.to_str())
     cfg["pre_tokenizer"]["add_prefix_space"] = True  # every piece would get its own prefix space

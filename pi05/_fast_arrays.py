@@ -1,0 +1,131 @@
+"""Array helpers of the FAST piece cache: a vectorised hash table, growable arrays, index ranges.
+
+Why: the cache is probed with about a million pieces per 10 000 chunks and grows in many small steps;
+a sorted key array needs a full re-sort on every growth and a Python dict a Python call per piece.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_M1 = np.uint64(0x9E3779B97F4A7C15)
+_M2 = np.uint64(0xC2B2AE3D27D4EB4F)
+_M3 = np.uint64(0xBF58476D1CE4E5B9)
+
+
+class KeyTable:
+    """Open-addressing (linear probing) hash table from exact 128-bit keys `(k1, k2)` (uint64 each) to
+    int64 values >= 0; every operation is a few numpy passes over the whole query."""
+
+    def __init__(self, log2: int = 12):
+        self._alloc(log2)
+        self.size = 0
+
+    def _alloc(self, log2: int) -> None:
+        self.log2 = log2
+        self.k1 = np.zeros(1 << log2, np.uint64)
+        self.k2 = np.zeros(1 << log2, np.uint64)
+        self.val = np.full(1 << log2, -1, np.int64)
+
+    def _slot(self, k1: np.ndarray, k2: np.ndarray) -> np.ndarray:
+        h = (k1 * _M1) ^ ((k2 ^ (k2 >> np.uint64(29))) * _M2)
+        h ^= h >> np.uint64(32)
+        h *= _M3
+        return (h >> np.uint64(64 - self.log2)).astype(np.int64)
+
+    def get(self, k1: np.ndarray, k2: np.ndarray) -> np.ndarray:
+        """Values of the keys, -1 where absent."""
+        out = np.full(k1.size, -1, np.int64)
+        if not self.size or not k1.size:
+            return out
+        mask = (1 << self.log2) - 1
+        pos = self._slot(k1, k2)
+        todo = np.arange(k1.size)
+        while todo.size:
+            p = pos[todo]
+            v = self.val[p]
+            hit = (v >= 0) & (self.k1[p] == k1[todo]) & (self.k2[p] == k2[todo])
+            out[todo[hit]] = v[hit]
+            go_on = (v >= 0) & ~hit
+            todo = todo[go_on]
+            pos[todo] = (p[go_on] + 1) & mask
+        return out
+
+    def put(self, k1: np.ndarray, k2: np.ndarray, val: np.ndarray) -> None:
+        """Insert keys that are distinct and absent (the caller checked with `get`)."""
+        if (self.size + k1.size) * 2 > (1 << self.log2):
+            used = self.val >= 0
+            old = self.k1[used], self.k2[used], self.val[used]
+            log2 = self.log2
+            while (self.size + k1.size) * 2 > (1 << log2):
+                log2 += 1
+            self._alloc(log2)
+            self.size = 0
+            self._insert(*old)
+        self._insert(k1, k2, np.asarray(val, np.int64))
+
+    def _insert(self, k1: np.ndarray, k2: np.ndarray, val: np.ndarray) -> None:
+        mask = (1 << self.log2) - 1
+        pos = self._slot(k1, k2)
+        todo = np.arange(k1.size)
+        while todo.size:
+            p = pos[todo]
+            free = self.val[p] < 0
+            # One winner per free slot; the others probe on.
+            _, first = np.unique(p[free], return_index=True)
+            win = todo[np.flatnonzero(free)[first]]
+            self.k1[pos[win]], self.k2[pos[win]], self.val[pos[win]] = k1[win], k2[win], val[win]
+            placed = np.zeros(k1.size, bool)
+            placed[win] = True
+            todo = todo[~placed[todo]]
+            pos[todo] = (pos[todo] + 1) & mask
+        self.size += k1.size
+
+
+class Grow:
+    """An append-only numpy array with amortised O(1) appends."""
+
+    def __init__(self, dtype):
+        self._a = np.zeros(1024, dtype)
+        self.n = 0
+
+    def extend(self, x: np.ndarray) -> None:
+        need = self.n + x.size
+        if need > self._a.size:
+            grown = np.zeros(max(need, 2 * self._a.size), self._a.dtype)
+            grown[: self.n] = self._a[: self.n]
+            self._a = grown
+        self._a[self.n : need] = x
+        self.n = need
+
+    @property
+    def a(self) -> np.ndarray:
+        """The live storage (valid up to `n`; indexing past it is the caller's bug)."""
+        return self._a
+
+
+def ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+    """Concatenation of `arange(s, s + n)` for each (s, n), without a Python loop: a cumulative sum of
+    ones with a jump at each range's first element (faster than repeat + arange on millions)."""
+    keep = lens > 0
+    starts, lens = np.asarray(starts, np.int64)[keep], np.asarray(lens, np.int64)[keep]
+    total = int(lens.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    step = np.ones(total, np.int64)
+    first = np.cumsum(lens) - lens
+    step[0] = starts[0]
+    step[first[1:]] = starts[1:] - (starts[:-1] + lens[:-1] - 1)
+    return np.cumsum(step, out=step)
+
+
+def exclusive_cumsum(x: np.ndarray) -> np.ndarray:
+    """`[0, x0, x0 + x1, ...]` with one more element than `x` (int64)."""
+    out = np.zeros(x.size + 1, np.int64)
+    np.cumsum(x, out=out[1:])
+    return out
+
+
+def text(codes: np.ndarray) -> str:
+    """Code points -> str, one UTF-32 decode for all."""
+    return np.ascontiguousarray(codes, dtype="<u4").tobytes().decode("utf-32-le")
