@@ -10,9 +10,10 @@
   normalised and chunked as recipes/experiment_data.py does, fitted on some demos, measured on others.
 - Round-trip RMSE in normalised units at scale 10 (bound: 0.5 / scale per coefficient).
 - Throughput: encode + decode of 10 000 chunks of 50 x 32 with `pi05.fast` (batched, vectorised, with
-  its piece cache over the tokenizer's BPE cold, warm from other chunks, warm from the same chunks,
-  and off) against the reference algorithm run per chunk (scipy DCT + `tokenizers` encode / decode +
-  Python chr/ord), alternating in one process, best of 3; every variant must give the reference ids.
+  its piece cache over the tokenizer's BPE cold (pieces, windows and spine checks all forgotten), warm
+  from other chunks, warm from the same chunks, and off) against the reference algorithm run per chunk
+  (scipy DCT + `tokenizers` encode / decode + Python chr/ord), alternating in one process, best of 3;
+  every variant must give the reference ids.
 """
 
 from __future__ import annotations
@@ -242,6 +243,18 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
         "max_abs_decode_diff": float(np.abs(acts - ref_acts).max()),
         "all_valid": bool(valid.all()),
         "fast_tokens_mean": float(np.mean([len(i) for i in ref_ids])),
+        # Ours sends each batch of new pieces to tokenizers as this many joined strings (one Rayon
+        # task each), so BPE runs on one thread; numpy's matmul uses the BLAS threads.
+        "bpe_strings_per_call": cache.threads,
+        "thread_env": {
+            k: os.environ.get(k)
+            for k in (
+                "RAYON_NUM_THREADS",
+                "TOKENIZERS_PARALLELISM",
+                "OPENBLAS_NUM_THREADS",
+                "OMP_NUM_THREADS",
+            )
+        },
         "load_avg_1m_after": os.getloadavg()[0],
     }
 

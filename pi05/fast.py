@@ -36,6 +36,7 @@ import numpy as np
 import tokenizers
 from jaxtyping import Bool, Float, Int
 
+from pi05._fast_arrays import exclusive_cumsum
 from pi05._fast_arrays import ranges as _ranges
 from pi05._fast_bpe import CachedBpe
 from pi05._fast_bpe import byte_level_tables as _byte_level_tables
@@ -204,7 +205,16 @@ class FastTokenizer:
         self._cp_len = np.array([len(c) for c in id_cps], np.int64)
         self._cp_off = np.concatenate([[0], np.cumsum(self._cp_len)[:-1]]).astype(np.int64)
         self._cp = np.array([x for c in id_cps for x in c], np.int32)
-        self._cp_float: np.ndarray | None = None
+        # The nonzero coefficients of each id, as (position among its code points, float value
+        # (code + min_token) / scale: the same float operations as on the integers). The zero
+        # coefficient decodes to 0.0, so a row starts as zeros and only these are written.
+        value = self._cp.astype(np.int64) + self.min_token
+        nonzero = value != 0
+        id_of_cp = np.repeat(np.arange(self.num_ids), self._cp_len)
+        self._nz_len = np.bincount(id_of_cp[nonzero], minlength=self.num_ids).astype(np.int64)
+        self._nz_off = exclusive_cumsum(self._nz_len)[:-1]
+        self._nz_pos = (np.arange(self._cp.size) - np.repeat(self._cp_off, self._cp_len))[nonzero]
+        self._nz_val = value[nonzero].astype(np.float64) / self.scale
         self.max_value = int(np.flatnonzero(known).max()) if known.any() else -1
         # Nearest representable value for clipping (ties go down).
         idx = np.flatnonzero(known)
@@ -349,16 +359,21 @@ class FastTokenizer:
         good = simple & (count == n)
         for i in np.flatnonzero(simple & ~good):
             reasons[int(i)] = f"{count[i]} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
-        # Coefficients straight from a float table of (code + min_token) / scale (the same float
-        # operations as on the integers), in blocks of rows that stay in cache.
         coeff = np.zeros((b, t, d))
         first_id = np.cumsum(lens) - lens
         good_rows = np.flatnonzero(good)
         step = max(1, _BLOCK_CODES // n)
+        flat_coeff = coeff.reshape(-1)
         for s in range(0, good_rows.size, step):
             blk = good_rows[s : s + step]
             sel = safe[_ranges(first_id[blk], lens[blk])]
-            coeff[blk] = self._cp_coeff(self._cp_off[sel], self._cp_len[sel]).reshape(-1, t, d)
+            # Each id's first code point in the output: its row's start plus the code points before
+            # it in the row (every good row has exactly n).
+            start = exclusive_cumsum(self._cp_len[sel])[:-1]
+            start += np.repeat((blk - np.arange(blk.size)) * n, lens[blk])
+            nz = self._nz_len[sel]
+            at = _ranges(self._nz_off[sel], nz)
+            flat_coeff[np.repeat(start, nz) + self._nz_pos[at]] = self._nz_val[at]
         for i in np.flatnonzero(ids_ok & ~simple).tolist():
             ids = np.asarray(rows[i], dtype=np.int64)
             raw = self._id_bytes[_ranges(self._id_offset[ids], self._id_nbytes[ids])].tobytes()
@@ -388,11 +403,6 @@ class FastTokenizer:
             coeff[s : s + step] = np.matmul(inverse, coeff[s : s + step])
         coeff[~valid] = 0.0
         return coeff, valid
-
-    def _cp_coeff(self, starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
-        if self._cp_float is None:
-            self._cp_float = (self._cp.astype(np.int64) + self.min_token).astype(np.float64) / self.scale
-        return self._cp_float[_ranges(starts, lens)]
 
     # ---- persistence --------------------------------------------------------------------------------
 
