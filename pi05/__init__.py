@@ -1,6 +1,7 @@
 """pi05: vision-language-action models (π0.5, π0, π0-FAST) from pure Equinox components."""
 
 from pi05.decode import Generated, Inferred, generate, infer
+from pi05.unstack import is_unstacked, stack_layers, unstack_layers
 from pi05.vla import (
     VLA,
     Observation,
@@ -26,7 +27,10 @@ __all__ = [
     "embed_suffix",
     "generate",
     "infer",
+    "is_unstacked",
     "loss_terms",
     "sample_actions",
+    "stack_layers",
+    "unstack_layers",
     "with_config",
 ]

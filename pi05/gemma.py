@@ -9,7 +9,9 @@ the action expert alone (reading it).
 Departures from the single-stream Gemma: the norm of a stream is chosen by composition (RMSNorm, or
 AdaRMSNorm with a conditioning vector for π0.5's expert), and residual branches are multiplied by the
 adaRMS gate when there is one. Layers are stacked on a leading axis (built with `filter_vmap`, run with
-`lax.scan`: compile time flat in depth), with a configurable remat policy.
+`lax.scan`: compile time flat in depth), with a configurable remat policy. For inference, `blocks` may
+instead be a tuple of per-layer blocks with their own buffers (`pi05.unstack_layers`), run by a Python
+loop: no layer's weights are sliced out of a stacked array, which XLA would copy on every call.
 
 Axis letters: B batch, T query length, S key length, D width, N heads, K kv heads, H head dim, F MLP width,
 L layers.
@@ -34,6 +36,7 @@ from pi05.nn import (
     KVCache,
     Modulation,
     RMSNorm,
+    SplitGeGLU,
     apply_rope,
     attend,
     dense_init,
@@ -91,7 +94,7 @@ class StreamBlock(eqx.Module):
     kv: Float[Array, "2 k d h"]
     o: Float[Array, "n h d"]
     ffw_norm: RMSNorm | AdaRMSNorm
-    mlp: GeGLU
+    mlp: GeGLU | SplitGeGLU  # SplitGeGLU only in an unstacked (inference) model
 
     def __init__(self, cfg: GemmaConfig, cond_dim: int | None, *, key: PRNGKeyArray):
         kq, kkv, ko, kmlp, kn1, kn2 = jr.split(key, 6)
@@ -190,7 +193,8 @@ class Mixture(eqx.Module):
     """The stacked mixture transformer with its token embedder (stream 0) and per-stream final norms."""
 
     embedder: Embedder
-    blocks: MixtureBlock  # every leaf has a leading layer axis L
+    # Stacked (every leaf has a leading layer axis L; training, checkpoints) or one block per layer.
+    blocks: MixtureBlock | tuple[MixtureBlock, ...]
     final_norms: tuple[RMSNorm | AdaRMSNorm, ...]
     remat: Remat = eqx.field(static=True, default="none")
     unroll: bool = eqx.field(static=True, default=False)
@@ -241,7 +245,14 @@ class Mixture(eqx.Module):
 
     @property
     def depth(self) -> int:
+        if isinstance(self.blocks, tuple):
+            return len(self.blocks)
         return self.blocks.streams[0].q.shape[0]
+
+    @property
+    def stacked(self) -> bool:
+        """Whether the layers are stacked on a leading axis (else a tuple, see `pi05.unstack_layers`)."""
+        return not isinstance(self.blocks, tuple)
 
     def __call__(
         self,
@@ -276,27 +287,39 @@ class Mixture(eqx.Module):
         if mask.shape != (b, t, s):
             raise ValueError(f"mask: expected shape {(b, t, s)} (batch, queries, keys), got {mask.shape}")
 
-        dynamic, static = eqx.partition(self.blocks, eqx.is_array)
         end = None if cache is None else cache.end
-
         pre = [(c.attn, c.ffw) if isinstance(c, StreamModulation) else None for c in conds]
 
-        def body(carry, layer):
-            params, kv, mods = layer
-            block = eqx.combine(params, static)
+        def run(block, carry, kv, mods):
             layer_conds = [
                 c if m is None else (Modulation(m[0]), Modulation(m[1]))
                 for c, m in zip(conds, mods, strict=True)
             ]
-            out, new_kv = block(carry, layer_conds, positions, mask, kv, end)
-            return out, new_kv
+            return block(carry, layer_conds, positions, mask, kv, end)
 
         if self.remat != "none":
-            body = jax.checkpoint(body, policy=_POLICIES[self.remat])
+            run = jax.checkpoint(run, policy=_POLICIES[self.remat])
         layer_kv = None if cache is None else (cache.k, cache.v)
-        # Unrolled (inference on a GPU): one straight-line program, no per-layer loop overhead.
-        unroll = self.depth if self.unroll else 1
-        outs, (ks, vs) = jax.lax.scan(body, list(xs), (dynamic, layer_kv, pre), unroll=unroll)
+        if isinstance(self.blocks, tuple):
+            # One block per layer, each with its own weight buffers: a straight-line program whose GEMMs
+            # read the parameters in place (the KV cache and the modulations are sliced: activations).
+            outs, ks, vs = list(xs), [], []
+            for i, block in enumerate(self.blocks):
+                kv_i = None if layer_kv is None else (layer_kv[0][i], layer_kv[1][i])
+                outs, (k_i, v_i) = run(block, outs, kv_i, jax.tree.map(lambda a, i=i: a[i], pre))
+                ks.append(k_i)
+                vs.append(v_i)
+            ks, vs = jnp.stack(ks), jnp.stack(vs)
+        else:
+            dynamic, static = eqx.partition(self.blocks, eqx.is_array)
+
+            def body(carry, layer):
+                params, kv, mods = layer
+                return run(eqx.combine(params, static), carry, kv, mods)
+
+            # Unrolled (inference on a GPU): one straight-line program, no per-layer loop overhead.
+            unroll = self.depth if self.unroll else 1
+            outs, (ks, vs) = jax.lax.scan(body, list(xs), (dynamic, layer_kv, pre), unroll=unroll)
         final_conds = [Modulation(c.final) if isinstance(c, StreamModulation) else c for c in conds]
         outs = [
             None if x is None else f(x, c)[0]
@@ -317,21 +340,25 @@ class Mixture(eqx.Module):
         matmul per norm over the stacked layers; pass the result as `conds` to skip the per-layer Dense.
         """
         out: list[StreamModulation | None] = []
+        layers = self.blocks if isinstance(self.blocks, tuple) else (self.blocks,)
         for i, c in enumerate(conds):
-            stream = self.blocks.streams[i]
+            stream = layers[0].streams[i]
             if c is None or not isinstance(stream.attn_norm, AdaRMSNorm):
                 out.append(None)
                 continue
             final = self.final_norms[i]
             assert isinstance(stream.ffw_norm, AdaRMSNorm) and isinstance(final, AdaRMSNorm)
 
-            def per_layer(norm: AdaRMSNorm, c=c):
-                return jax.vmap(lambda lin: lin(c))(norm.modulation)
+            def per_layer(get, c=c, i=i):
+                if self.stacked:
+                    return jax.vmap(lambda lin: lin(c))(get(layers[0].streams[i]).modulation)
+                # Unstacked: one Dense per layer on its own kernel (no stacked weight to slice), stacked out.
+                return jnp.stack([get(b.streams[i]).modulation(c) for b in layers])
 
             out.append(
                 StreamModulation(
-                    attn=per_layer(stream.attn_norm),
-                    ffw=per_layer(stream.ffw_norm),
+                    attn=per_layer(lambda s: s.attn_norm),
+                    ffw=per_layer(lambda s: s.ffw_norm),
                     final=final.modulation(c),
                 )
             )

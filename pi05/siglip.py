@@ -128,7 +128,7 @@ class Siglip(eqx.Module):
     patch_kernel: Float[Array, "ph pw c w"]
     patch_bias: Float[Array, " w"]
     pos_embedding: Float[Array, "1 p w"]
-    blocks: EncoderBlock  # stacked: leading axis = depth
+    blocks: EncoderBlock | tuple[EncoderBlock, ...]  # stacked (leading axis = depth) or one per layer
     encoder_norm: LayerNorm
     head: Linear
     patch_size: int = eqx.field(static=True)
@@ -164,17 +164,31 @@ class Siglip(eqx.Module):
         x = self.stem(images)
         b, gh, gw, w = x.shape
         x = x.reshape(b, gh * gw, w) + self.pos_embedding.astype(x.dtype)
-        dynamic, static = eqx.partition(self.blocks, eqx.is_array)
 
-        def body(x, params):
-            return eqx.combine(params, static)(x), None
+        def run(block: EncoderBlock, x):
+            return block(x)
 
         if self.remat != "none":
             from pi05.gemma import _POLICIES
 
-            body = jax.checkpoint(body, policy=_POLICIES[self.remat])
-        x, _ = jax.lax.scan(body, x, dynamic, unroll=self.blocks.mlp_in.kernel.shape[0] if self.unroll else 1)
+            run = jax.checkpoint(run, policy=_POLICIES[self.remat])
+        if isinstance(self.blocks, tuple):  # unstacked (`pi05.unstack_layers`): weights read in place
+            for block in self.blocks:
+                x = run(block, x)
+            return self.encoder_norm(x)
+        dynamic, static = eqx.partition(self.blocks, eqx.is_array)
+
+        def body(x, params):
+            return run(eqx.combine(params, static), x), None
+
+        x, _ = jax.lax.scan(body, x, dynamic, unroll=self.depth if self.unroll else 1)
         return self.encoder_norm(x)
+
+    @property
+    def depth(self) -> int:
+        if isinstance(self.blocks, tuple):
+            return len(self.blocks)
+        return self.blocks.mlp_in.kernel.shape[0]
 
     def __call__(self, images: Float[Array, "b s s 3"]) -> Float[Array, "b p d"]:
         return self.head(self.encode(images))

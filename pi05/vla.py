@@ -38,6 +38,7 @@ from pi05.gemma import GemmaConfig, Mixture, Remat, StreamModulation
 from pi05.nn import KVCache, make_attn_mask
 from pi05.nn.attention import AttentionImpl
 from pi05.siglip import Siglip, SiglipConfig
+from pi05.unstack import is_unstacked, stack_layers, unstack_layers  # noqa: F401  (pi05.vla.unstack_layers)
 
 DEFAULT_CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 
@@ -145,7 +146,10 @@ def with_config(model: VLA, **changes) -> VLA:
             f"(allowed: {sorted(_RUNTIME_FIELDS)})"
         )
     cfg = dataclasses.replace(model.config, **changes)
-    blocks = _with_static(model.llm.blocks, attn_impl=cfg.attn_impl)
+    if isinstance(model.llm.blocks, tuple):  # unstacked (`unstack_layers`)
+        blocks = tuple(_with_static(blk, attn_impl=cfg.attn_impl) for blk in model.llm.blocks)
+    else:
+        blocks = _with_static(model.llm.blocks, attn_impl=cfg.attn_impl)
     llm = _with_static(model.llm, blocks=blocks, remat=cfg.remat, unroll=cfg.unroll)
     vision = _with_static(model.vision, remat=cfg.remat, unroll=cfg.unroll)
     return _with_static(model, config=cfg, llm=llm, vision=vision)

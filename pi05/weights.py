@@ -24,9 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from pi05.expert import Pi0ActionHead, Pi0HeadConfig, Pi05ActionHead, Pi05HeadConfig
-from pi05.gemma import GemmaConfig
+from pi05.gemma import GemmaConfig, MixtureBlock
 from pi05.nn import AdaRMSNorm
-from pi05.siglip import SiglipConfig
+from pi05.siglip import EncoderBlock, SiglipConfig
+from pi05.unstack import stack_layers
 from pi05.vla import VLA, VLAConfig
 
 Where = Callable[[VLA], Any]
@@ -42,6 +43,17 @@ def _norm(prefix: str, get: Callable[[VLA], Any], adaptive: bool) -> list[tuple[
     return [(f"{prefix}/scale", lambda m: get(m).scale)]
 
 
+def _vblocks(m: VLA) -> EncoderBlock:
+    """The stacked SigLIP blocks (openpi's layout; restack an unstacked model with `stack_layers`)."""
+    assert not isinstance(m.vision.blocks, tuple), "weights: expected the stacked layout"
+    return m.vision.blocks
+
+
+def _lblocks(m: VLA) -> MixtureBlock:
+    assert not isinstance(m.llm.blocks, tuple), "weights: expected the stacked layout"
+    return m.llm.blocks
+
+
 def name_map(model: VLA) -> list[tuple[str, Where]]:
     """(openpi path, accessor) for every parameter of `model`."""
     img, llm = "PaliGemma/img", "PaliGemma/llm"
@@ -51,28 +63,28 @@ def name_map(model: VLA) -> list[tuple[str, Where]]:
         (f"{img}/embedding/kernel", lambda m: m.vision.patch_kernel),
         (f"{img}/embedding/bias", lambda m: m.vision.patch_bias),
         (f"{img}/pos_embedding", lambda m: m.vision.pos_embedding),
-        (f"{blk}/LayerNorm_0/scale", lambda m: m.vision.blocks.norm1.scale),
-        (f"{blk}/LayerNorm_0/bias", lambda m: m.vision.blocks.norm1.bias),
-        (f"{blk}/LayerNorm_1/scale", lambda m: m.vision.blocks.norm2.scale),
-        (f"{blk}/LayerNorm_1/bias", lambda m: m.vision.blocks.norm2.bias),
-        *_linear(f"{blk}/MlpBlock_0/Dense_0", lambda m: m.vision.blocks.mlp_in),
-        *_linear(f"{blk}/MlpBlock_0/Dense_1", lambda m: m.vision.blocks.mlp_out),
+        (f"{blk}/LayerNorm_0/scale", lambda m: _vblocks(m).norm1.scale),
+        (f"{blk}/LayerNorm_0/bias", lambda m: _vblocks(m).norm1.bias),
+        (f"{blk}/LayerNorm_1/scale", lambda m: _vblocks(m).norm2.scale),
+        (f"{blk}/LayerNorm_1/bias", lambda m: _vblocks(m).norm2.bias),
+        *_linear(f"{blk}/MlpBlock_0/Dense_0", lambda m: _vblocks(m).mlp_in),
+        *_linear(f"{blk}/MlpBlock_0/Dense_1", lambda m: _vblocks(m).mlp_out),
         (f"{img}/Transformer/encoder_norm/scale", lambda m: m.vision.encoder_norm.scale),
         (f"{img}/Transformer/encoder_norm/bias", lambda m: m.vision.encoder_norm.bias),
         *_linear(f"{img}/head", lambda m: m.vision.head),
         (f"{llm}/embedder/input_embedding", lambda m: m.llm.embedder.table),
     ]
     for proj in ("query", "key", "value"):
-        out.append((f"{mha}/{proj}/kernel", lambda m, p=proj: getattr(m.vision.blocks.attn, p)))
-        out.append((f"{mha}/{proj}/bias", lambda m, p=proj: getattr(m.vision.blocks.attn, f"{p}_bias")))
-    out.append((f"{mha}/out/kernel", lambda m: m.vision.blocks.attn.out))
-    out.append((f"{mha}/out/bias", lambda m: m.vision.blocks.attn.out_bias))
-    for i, stream in enumerate(model.llm.blocks.streams):
+        out.append((f"{mha}/{proj}/kernel", lambda m, p=proj: getattr(_vblocks(m).attn, p)))
+        out.append((f"{mha}/{proj}/bias", lambda m, p=proj: getattr(_vblocks(m).attn, f"{p}_bias")))
+    out.append((f"{mha}/out/kernel", lambda m: _vblocks(m).attn.out))
+    out.append((f"{mha}/out/bias", lambda m: _vblocks(m).attn.out_bias))
+    for i, stream in enumerate(_lblocks(model).streams):
         sfx = "" if i == 0 else f"_{i}"
         adaptive = isinstance(stream.attn_norm, AdaRMSNorm)
 
         def s(m, i=i):
-            return m.llm.blocks.streams[i]
+            return _lblocks(m).streams[i]
 
         lay = f"{llm}/layers"
         out += [
@@ -148,6 +160,7 @@ def from_openpi(params: Mapping[str, Any], config: VLAConfig, *, dtype=None) -> 
 
 def to_openpi(model: VLA, *, flat: bool = False) -> dict[str, Any]:
     """Our model → openpi's parameter tree (numpy arrays), nested unless `flat`."""
+    model = stack_layers(model)  # openpi's layout is stacked; an unstacked inference model is restacked
     out = {name: np.asarray(where(model)) for name, where in name_map(model)}
     return out if flat else unflatten(out)
 
@@ -196,7 +209,8 @@ def config_from_dict(d: Any) -> Any:
 
 
 def save(path: str | Path, model: VLA) -> Path:
-    """Write `config.json` and `model.eqx` into the directory `path`."""
+    """Write `config.json` and `model.eqx` into the directory `path` (always in the stacked layout)."""
+    model = stack_layers(model)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     (path / "config.json").write_text(json.dumps(config_to_dict(model.config), indent=1))

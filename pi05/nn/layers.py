@@ -86,6 +86,23 @@ class GeGLU(eqx.Module):
         return jnp.einsum("...f,fd->...d", gate * up, self.linear.astype(x.dtype))
 
 
+class SplitGeGLU(eqx.Module):
+    """`GeGLU` with the gate and up projections in separate arrays (`pi05.unstack_layers` makes it).
+
+    The same maths; for inference only. `GeGLU.gating[0]` is a slice of one (2, D, F) array, which XLA
+    copies out before a library GEMM (cuBLAS) on every call; two arrays feed their GEMMs in place.
+    """
+
+    gate: Float[Array, "d f"]
+    up: Float[Array, "d f"]
+    linear: Float[Array, "f d"]
+
+    def __call__(self, x: Float[Array, "*b d"]) -> Float[Array, "*b d"]:
+        gate = jax.nn.gelu(jnp.einsum("...d,df->...f", x, self.gate.astype(x.dtype)), approximate=True)
+        up = jnp.einsum("...d,df->...f", x, self.up.astype(x.dtype))
+        return jnp.einsum("...f,fd->...d", gate * up, self.linear.astype(x.dtype))
+
+
 class Embedder(eqx.Module):
     """Token embedding table, tied with the output logits (Gemma).
 
