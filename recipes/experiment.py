@@ -64,6 +64,15 @@ class Preset:
     # "joint" (absolute joint targets); the mobile TIAGo (MM) always uses joint targets.
     control: str = "ee"
     task_items: dict[str, int] = dataclasses.field(default_factory=dict)  # per-task item count override
+    # "random" (fixtures tinted per scene) or "fixed" (fixture colours fixed; items, layout, light vary)
+    palette: str = "random"
+    # Episode openings: per task, this many more training scenes recorded for their first
+    # `opening_steps` control steps only (the approach and grasp: where the policy must find the item in
+    # the image), a cheap way to show the model many more scenes. They join the task's robot data
+    # (and HL, WD) at `opening_share` of the full demos' mixture weight.
+    openings: dict[str, int] = dataclasses.field(default_factory=dict)
+    opening_steps: int = 30
+    opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
     model: ModelSize = dataclasses.field(default_factory=ModelSize)
     max_token_len: int = 96
@@ -96,6 +105,11 @@ class Preset:
                 f"Preset.image_size: expected a multiple of model.patch_size={self.model.patch_size}, "
                 f"got {self.image_size}"
             )
+        unknown = sorted(set(self.openings) - {t for t, _ in self.tasks})
+        if unknown:
+            raise ValueError(f"Preset.openings: {unknown} are not in Preset.tasks")
+        if self.openings and self.opening_steps < 1:
+            raise ValueError(f"Preset.opening_steps: expected >= 1, got {self.opening_steps}")
         if self.control not in ("ee", "joint"):
             raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
         if not 1 <= self.execute <= self.action_horizon:
@@ -117,6 +131,7 @@ class Preset:
             self.control_for(kind),
             n_items=self.task_items.get(name),
             image_size=self.image_size,
+            palette=self.palette,
             **overrides,
         )
 
@@ -129,6 +144,7 @@ class Preset:
             posttrain_steps=s(self.posttrain_steps, steps, 2),
             demos=s(self.demos, data, 2),
             task_demos={t: s(n, data, 2) for t, n in self.task_demos.items()},
+            openings={t: s(n, data, 2) for t, n in self.openings.items()},
             eval_episodes=s(self.eval_episodes, data, 2),
         )
 

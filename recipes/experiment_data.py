@@ -179,7 +179,6 @@ def trim_done(ep: Episode, keep: int) -> Episode:
 
 def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
     """Stage 1: demos per task (resumable per task), VI segments and WD items. Returns the data meta."""
-    import jax
     from tqdm.auto import tqdm
 
     from embodiments.sim import household
@@ -198,26 +197,15 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
         seed = preset.seed * 1000 + household.names().index(task_name)
         n = preset.demos_for(task_name)
         eps, initial = experiment_control.generate_demos(task, n, seed=seed)
-        layout, qpos0 = initial.layout, np.asarray(initial.data.qpos)
-        episodes, vi, web = [], [], []
-        for i, d in enumerate(eps):
-            ep = trim_done(Episode.from_dict(d, where=f"{task_name}[{i}]"), keep=preset.keep_done)
-            episodes.append(ep)
-            for a, b, text in _segments(ep.subtasks or []):
-                vi.append(
-                    dataclasses.replace(
-                        ep,
-                        images={k: v[a:b] for k, v in ep.images.items()},
-                        state=ep.state[a:b],
-                        actions=ep.actions[a:b],
-                        prompt=text,
-                        subtasks=list(ep.subtasks[a:b]),  # type: ignore[index]
-                    )
-                )
-            lay = jax.tree.map(lambda x, i=i: x[i], layout)
-            names = [task.describe(c, k) for c, k in zip(lay.item_category, lay.item_colour, strict=True)]
-            boxes = project_boxes(task, lay, qpos0[i], preset.image_size)
-            web += web_items(ep.images[task.robot.base_camera][0], names, boxes, f"{task_name}[{i}]")
+        episodes, vi, web = _record(task, eps, initial, preset, task_name)
+        n_open = preset.openings.get(task_name, 0)
+        if n_open:
+            # Different seed, so different scenes; long enough for a full chunk at each kept frame.
+            t_open = preset.make_task(task_name, horizon=preset.opening_steps + preset.action_horizon)
+            o_eps, o_init = experiment_control.generate_demos(t_open, n_open, seed=seed + 500)
+            openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", trim=False)
+            write_episodes(data_dir / f"{kind}-{task_name}-open", openings)
+            web += o_web
         write_episodes(data_dir / f"{kind}-{task_name}", episodes)
         write_episodes(data_dir / f"VI-{task_name}", vi)
         _save_web(data_dir / f"WD-{task_name}.npz", web)
@@ -232,10 +220,40 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
             "frames": int(sum(e.length for e in episodes)),
             "vi_segments": len(vi),
             "web_items": len(web),
+            "openings": n_open,
+            "opening_frames": int(sum(e.length for e in openings)) if n_open else 0,
             "expert_success": success,
         }
         meta_path.write_text(json.dumps(meta, indent=1))
     return meta
+
+
+def _record(task, eps: list[dict], initial, preset, where: str, *, trim: bool = True):
+    """Episodes (done tails trimmed), VI segments and WD items of one batch of expert rollouts."""
+    import jax
+
+    layout, qpos0 = initial.layout, np.asarray(initial.data.qpos)
+    episodes, vi, web = [], [], []
+    for i, d in enumerate(eps):
+        ep = Episode.from_dict(d, where=f"{where}[{i}]")
+        ep = trim_done(ep, keep=preset.keep_done) if trim else ep
+        episodes.append(ep)
+        for a, b, text in _segments(ep.subtasks or []):
+            vi.append(
+                dataclasses.replace(
+                    ep,
+                    images={k: v[a:b] for k, v in ep.images.items()},
+                    state=ep.state[a:b],
+                    actions=ep.actions[a:b],
+                    prompt=text,
+                    subtasks=list(ep.subtasks[a:b]),  # type: ignore[index]
+                )
+            )
+        lay = jax.tree.map(lambda x, i=i: x[i], layout)
+        names = [task.describe(c, k) for c, k in zip(lay.item_category, lay.item_colour, strict=True)]
+        boxes = project_boxes(task, lay, qpos0[i], preset.image_size)
+        web += web_items(ep.images[task.robot.base_camera][0], names, boxes, f"{where}[{i}]")
+    return episodes, vi, web
 
 
 def _save_web(path: Path, items: list[dict]) -> None:
@@ -275,34 +293,47 @@ def load_web(path: Path) -> list[dict]:
 
 
 def sources(
-    data_dir: Path, meta: dict, *, horizon: int, kinds: Sequence[str], weights: dict[str, float]
+    data_dir: Path,
+    meta: dict,
+    *,
+    horizon: int,
+    kinds: Sequence[str],
+    weights: dict[str, float],
+    opening_share: float = 0.5,
 ) -> list[Source]:
-    """The mixture's sources for the kinds a stage trains on (one per task and kind)."""
+    """The mixture's sources for the kinds a stage trains on (one per task and kind; a task's episode
+    openings, if any, are one more robot and HL source at `opening_share` of the demos' weight)."""
     out: list[Source] = []
     for task_name, info in meta["tasks"].items():
         rel = info_relative_dims(info)
-        demos_dir = EpisodeDir(data_dir / f"{info['kind']}-{task_name}")
-        robot = lambda d, target=None, name="", rel=rel: ChunkRelative(
-            RobotDataset(d, horizon=horizon, name=name, target=target), rel
+        kind = info["kind"]
+        robot = lambda d, target=None, name="", lengths=None, rel=rel: ChunkRelative(
+            RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths), rel
         )
-        if info["kind"] in kinds:
-            out.append(
-                Source(
-                    kind=info["kind"],
-                    name=f"{info['kind']}-{task_name}",
-                    weight=weights[info["kind"]],
-                    dataset=robot(demos_dir, name=f"{info['kind']}-{task_name}"),
+        dirs = [(EpisodeDir(data_dir / f"{kind}-{task_name}"), "", 1.0, None)]
+        if info.get("openings"):
+            o = EpisodeDir(data_dir / f"{kind}-{task_name}-open")
+            # Openings stop mid-task: keep only frames whose whole action chunk was recorded.
+            dirs.append((o, "-open", opening_share, np.maximum(o.lengths - horizon, 1)))
+        for d, tag, share, lengths in dirs:
+            if kind in kinds:
+                out.append(
+                    Source(
+                        kind=kind,
+                        name=f"{kind}-{task_name}{tag}",
+                        weight=weights[kind] * share,
+                        dataset=robot(d, name=f"{kind}-{task_name}{tag}", lengths=lengths),
+                    )
                 )
-            )
-        if "HL" in kinds:
-            out.append(
-                Source(
-                    kind="HL",
-                    name=f"HL-{task_name}",
-                    weight=weights["HL"],
-                    dataset=robot(demos_dir, target="subtask", name=f"HL-{task_name}"),
+            if "HL" in kinds:
+                out.append(
+                    Source(
+                        kind="HL",
+                        name=f"HL-{task_name}{tag}",
+                        weight=weights["HL"] * share,
+                        dataset=robot(d, target="subtask", name=f"HL-{task_name}{tag}", lengths=lengths),
+                    )
                 )
-            )
         if "VI" in kinds and info["kind"] != "CE":
             vi = EpisodeDir(data_dir / f"VI-{task_name}")
             out.append(

@@ -162,7 +162,12 @@ def train_stage(
     cfg = model_config(preset, head="pi0" if stage.name == "pi0" else "pi05")
     layout = prompt_layout(preset)
     srcs = experiment_data.sources(
-        data_dir, data_meta, horizon=cfg.action_horizon, kinds=stage.kinds, weights=dict(stage.weights)
+        data_dir,
+        data_meta,
+        horizon=cfg.action_horizon,
+        kinds=stage.kinds,
+        weights=dict(stage.weights),
+        opening_share=preset.opening_share,
     )
     loader = make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed)
     key = jr.key(preset.seed)

@@ -124,7 +124,11 @@ def _home(task: Task, state: State, cartesian: bool):
 
 def dishes_expert(task: household.DishesInSink, state: State, cartesian: bool = False):
     done = task.in_goal(state)
-    item = jnp.where(state.held >= 0, state.held, jnp.argmin(done)).astype(jnp.int32)
+    # Nearest remaining item to the robot's base first: which item comes next is then a property of
+    # the scene a policy can see, not of the items' hidden index order.
+    dist = jnp.linalg.norm(task.item_pos(state)[:, :2], axis=-1)
+    nearest = jnp.argmin(jnp.where(done, jnp.inf, dist))
+    item = jnp.where(state.held >= 0, state.held, nearest).astype(jnp.int32)
     goal = state.data.xpos[task.fixture_body["sink"]]
     target, grip, kind = _pick_place(task, state, item, goal, task.config.scene.counter_height + 0.3)
     all_done = jnp.all(done)

@@ -53,8 +53,13 @@ class TaskConfig:
     image_size: int = 32
     split: str = "train"
     distinct_items: bool = False
+    # "random": every fixture (counter, sink, walls, ...) gets a random tint per scene (domain
+    # randomisation); "fixed": fixtures keep the scene's default colours, items and light still vary.
+    palette: str = "random"
 
     def __post_init__(self):
+        if self.palette not in ("random", "fixed"):
+            raise ValueError(f"TaskConfig.palette: expected 'random' or 'fixed', got {self.palette!r}")
         if self.split not in scene.SPLITS:
             raise ValueError(f"TaskConfig.split: expected one of {sorted(scene.SPLITS)}, got {self.split!r}")
         if self.horizon < 1:
@@ -184,7 +189,8 @@ class Task:
         tint = jax.random.uniform(k_pal, (m.ngeom, 3), minval=0.35, maxval=0.95)
         fixture = np.array([self.mj_model.geom_contype[g] == 1 for g in range(m.ngeom)])
         fixture[self.item_geom] = False
-        rgba = rgba.at[:, :3].set(jnp.where(jnp.asarray(fixture)[:, None], tint, rgba[:, :3]))
+        if self.config.palette == "random":
+            rgba = rgba.at[:, :3].set(jnp.where(jnp.asarray(fixture)[:, None], tint, rgba[:, :3]))
         light = jnp.array([0.3, -0.2, 1.0]) + jax.random.uniform(k_light, (3,), minval=-0.3, maxval=0.3)
         layout = scene.Layout(
             body_pos=body_pos,

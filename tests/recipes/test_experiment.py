@@ -24,6 +24,8 @@ def short_run(tmp_path_factory):
         model=experiment.ModelSize(patch_size=4),
         demos=2,
         task_demos={},
+        openings={"dishes_in_sink": 2},
+        opening_steps=3,
         eval_episodes=2,
         pretrain_steps=2,
         posttrain_steps=2,
@@ -51,6 +53,16 @@ def test_main_job_writes_every_stage(short_run):
     meta = json.loads((out / "data/meta.json").read_text())
     assert {t["embodiment"] for t in meta["tasks"].values()} == {"panda", "tiago"}
     assert all(t["vi_segments"] > 0 and t["web_items"] > 0 for t in meta["tasks"].values())
+    dishes = meta["tasks"]["dishes_in_sink"]
+    assert dishes["openings"] == 2 and dishes["opening_frames"] == 2 * (3 + _p.action_horizon)
+    assert meta["tasks"]["laundry_in_basket"]["openings"] == 0
+    srcs = experiment_data.sources(
+        out / "data", meta, horizon=_p.action_horizon, kinds=("ME", "HL"), weights={"ME": 2.0, "HL": 1.0}
+    )
+    by_name = {s.name: s for s in srcs}
+    assert by_name["ME-dishes_in_sink-open"].weight == 1.0 and by_name["HL-dishes_in_sink-open"].weight == 0.5
+    # only frames whose whole chunk was recorded: 3 per opening
+    assert len(by_name["ME-dishes_in_sink-open"].dataset.inner) == 2 * 3
     assert set(res["results"]) == {"pi05", "random", "implicit-HL"}
     s = res["results"]["pi05"]["dishes_in_sink"]
     assert s["n"] == 2 and 0.0 <= s["progress"] <= 1.0 and len(s["progress_per_episode"]) == 2
@@ -153,6 +165,8 @@ def test_bad_names_and_presets_raise():
         dataclasses.replace(experiment.preset("tiny"), eval_tasks=("items_in_drawer", "nope"))
     with pytest.raises(ValueError, match="patch_size"):
         dataclasses.replace(experiment.preset("tiny"), image_size=18)
+    with pytest.raises(ValueError, match=r"Preset\.openings"):
+        dataclasses.replace(experiment.preset("tiny"), openings={"laundry": 3})
     with pytest.raises(ValueError, match="no data left"):
         experiment._stage_for(experiment.Variant(name="x", drop=("MM", "ME", "CE", "HL", "WD")), "pretrain")
 

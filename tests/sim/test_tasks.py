@@ -75,3 +75,31 @@ def test_same_seed_same_episode_and_finite(name):
     assert not np.allclose(other.data.qpos, runs[0].data.qpos)
     prompt = t.prompt(jax.tree.map(lambda x: x[0], runs[0].layout), int(runs[0].target[0]))
     assert isinstance(prompt, str) and len(prompt) > 10
+
+
+def test_fixed_palette_keeps_fixture_colours_and_varies_items():
+    keys = jax.random.split(jax.random.key(5), 4)
+    fixed = household.make("dishes_in_sink", image_size=8, palette="fixed")
+    rand = task("dishes_in_sink")
+    fixture = np.array([fixed.mj_model.geom_contype[g] == 1 for g in range(fixed.model.ngeom)])
+    fixture[np.asarray(fixed.item_geom)] = False
+    lay_f = jax.vmap(lambda k: fixed.initial(k)[0])(keys)
+    lay_r = jax.vmap(lambda k: rand.initial(k)[0])(keys)
+    rgba_f, rgba_r = np.asarray(lay_f.geom_rgba), np.asarray(lay_r.geom_rgba)
+    np.testing.assert_array_equal(
+        rgba_f[:, fixture], np.broadcast_to(fixed.mj_model.geom_rgba[fixture], rgba_f[:, fixture].shape)
+    )
+    assert np.ptp(rgba_r[:, fixture, :3], axis=0).max() > 0.1  # random palettes differ between scenes
+    assert np.ptp(rgba_f[:, np.asarray(fixed.item_geom), :3], axis=0).max() > 0  # items still vary
+    np.testing.assert_array_equal(np.asarray(lay_f.body_pos), np.asarray(lay_r.body_pos))  # same layouts
+    with pytest.raises(ValueError, match=r"TaskConfig\.palette"):
+        household.make("dishes_in_sink", image_size=8, palette="pastel")
+
+
+def test_dishes_expert_takes_the_nearest_item_first():
+    t = task("dishes_in_sink")
+    states = jax.vmap(t.reset)(jax.random.split(jax.random.key(2), 6))
+    _, _, item = jax.vmap(experts.expert(t))(states)
+    dist = np.linalg.norm(np.asarray(jax.vmap(t.item_pos)(states))[:, :, :2], axis=-1)
+    np.testing.assert_array_equal(np.asarray(item), dist.argmin(-1))
+    assert len(set(np.asarray(item).tolist())) > 1  # not simply item 0 every time
