@@ -2,6 +2,7 @@
 
     python benchmarks/inference.py                 # full size, on the GPU (random bf16 weights)
     python benchmarks/inference.py --config pi05-dummy --image-size 224   # CPU smoke / regression run
+    python benchmarks/inference.py --unroll        # unrolled and unstacked (--stacked: the old layout)
 
 Three 224 px cameras, 200 prompt tokens (all valid), a 50-step chunk, 10 flow steps, a 12-token subtask.
 Prints a table with the floor computed from this run's measured ceilings: prefix FLOPs (XLA's count)
@@ -56,6 +57,12 @@ def observation(cfg, batch, n_tokens):
     )
 
 
+def stream_arrays(model, i: int) -> list:
+    """Stream i's layer weights, stacked or unstacked (`pi05.unstack_layers`)."""
+    blocks = model.llm.blocks if isinstance(model.llm.blocks, tuple) else (model.llm.blocks,)
+    return [b.streams[i] for b in blocks]
+
+
 def prefix_flop_count(cfg, b, n_prompt) -> float:
     """Matmul FLOPs of the prefix pass (SigLIP over every camera + the backbone over the prefix).
 
@@ -84,6 +91,7 @@ def main():
     p.add_argument("--subtask-tokens", type=int, default=12)
     p.add_argument("--tag", default="")
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
+    p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
     args = p.parse_args()
 
     cfg = zoo.config(args.config)
@@ -93,9 +101,10 @@ def main():
     if cfg.max_token_len < 200 + args.subtask_tokens and args.config == "pi05":
         cfg = dataclasses.replace(cfg, max_token_len=200)
     dtype = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
+    unstack = args.unroll and not args.stacked
     print(
         f"device {common.device_name()}  config {cfg.name}  dtype {args.dtype}  "
-        f"attn {args.attn}  unroll {args.unroll}",
+        f"attn {args.attn}  unroll {args.unroll}  layers {'unstacked' if unstack else 'stacked'}",
         flush=True,
     )
     ceil = common.ceilings() if jax.devices()[0].platform == "gpu" else common.ceilings(n=1024, copy_gb=0.25)
@@ -105,7 +114,9 @@ def main():
     )
     t0 = time.perf_counter()
     model = random_model(cfg, dtype)
-    common.sync(jax.tree.leaves(model)[0])
+    if unstack:  # once, eagerly: each layer's weights in their own buffers (no per-call slice copies)
+        model = pi05.unstack_layers(model)
+    common.sync(jax.tree.leaves(model))
     print(f"built model in {time.perf_counter() - t0:.1f} s", flush=True)
     n_prompt = min(200, cfg.max_token_len)
 
@@ -117,6 +128,8 @@ def main():
     )
     pre = jax.jit(lambda m, o: prefill(m, o)[2])
     rows, results = [], {"config": cfg.name, "dtype": args.dtype, "attn": args.attn, "ceilings": ceil}
+    results["layers"] = "unstacked" if unstack else "stacked"
+    results["unroll"] = args.unroll
     for b in [int(x) for x in args.batches.split(",")]:
         obs = observation(cfg, b, n_prompt)
         noise = jr.normal(jr.key(2), (b, cfg.action_horizon, cfg.action_dim), jnp.float32)
@@ -130,7 +143,7 @@ def main():
         expert_bytes = sum(
             x.size * x.dtype.itemsize
             for x in jax.tree.leaves(
-                eqx.filter((model.llm.blocks.streams[1], model.llm.final_norms[1], model.head), eqx.is_array)
+                eqx.filter((stream_arrays(model, 1), model.llm.final_norms[1], model.head), eqx.is_array)
             )
         )
         kv = jax.eval_shape(lambda m, o: prefill(m, o)[2], model, obs)
@@ -167,7 +180,7 @@ def main():
             backbone_bytes = sum(
                 x.size * x.dtype.itemsize
                 for x in jax.tree.leaves(
-                    eqx.filter((model.llm.blocks.streams[0], model.llm.embedder), eqx.is_array)
+                    eqx.filter((stream_arrays(model, 0), model.llm.embedder), eqx.is_array)
                 )
             )
             decode_ms = (backbone_bytes + kv_bytes) / (ceil["copy_tb_s"] * 1e12) * 1e3

@@ -2,12 +2,17 @@
 
     python benchmarks/profile.py                      # full-size pi05 on the GPU: sample_actions, infer
     python benchmarks/profile.py --config pi05-dummy --image-size 224   # CPU smoke run
+    python benchmarks/profile.py --layers unstacked,stacked --budget-s 120   # before / after, one call
 
 Traces `--calls` calls of each compiled function with `jax.profiler`, reads the trace back
 (`ProfileData.from_file`) and prints, per function: wall time per call, device busy time per call (the
 sum of kernel durations on the device's streams; wall minus busy is launch / host overhead), and the
-kernels that take the most time, grouped by kind (GEMM, attention, fusion, copy ...). Writes
-benchmarks/results/profile_<platform><tag>.json.
+kernels that take the most time, grouped by kind (GEMM, attention, fusion, copy ...), and the weight
+copies XLA compiled in (`pi05.hlo_audit` on the optimised HLO: slices of stacked weights, once per call
+and inside loops once per iteration). `--layers`: the layer layout(s) to run — `unstacked`
+(`pi05.unstack_layers`, the default with unrolling: every layer's weights in their own buffers) and/or
+`stacked` (the `[L, ...]` training layout, sliced per layer). Writes
+benchmarks/results/profile_<platform><tag>.json (keys `<fn>` for the first layout, `<fn>[<layout>]` after).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import jax.numpy as jnp
 import jax.random as jr
 
 import pi05
+from pi05 import hlo_audit
 from pi05.vla import prefill
 from recipes import zoo
 
@@ -125,10 +131,24 @@ def show(name: str, r: dict) -> None:
         flush=True,
     )
     print("   by kind: " + ", ".join(f"{k} {v:.2f} ms" for k, v in r["by_kind_ms"].items()))
+    copies = r.get("weight_copies") or {}
+    print(
+        "   weight copies in the HLO: "
+        + (", ".join(f"{k} x{v['count']} {v['mb']:.1f} MB" for k, v in copies.items()) or "none")
+    )
     for k in r["top_kernels"][:15]:
         print(f"   {k['ms_per_call']:7.3f} ms  x{k['count_per_call']:<5.0f} {k['kind']:<9} {k['name'][:90]}")
     if not r["top_kernels"]:
         print("   (no device stream events; trace lines: " + "; ".join(r["trace_lines"]) + ")")
+
+
+def weight_copies(compiled) -> dict:
+    """Count / MB of the weight copies in the compiled HLO, per kind (see `pi05.hlo_audit`)."""
+    text = compiled.as_text()
+    if not text:
+        return {}
+    summ = hlo_audit.summary(hlo_audit.weight_copies(text, prefix="m."))
+    return {k: {"count": v["count"], "mb": v["bytes"] / 2**20} for k, v in summ.items()}
 
 
 def main():
@@ -140,8 +160,15 @@ def main():
     p.add_argument("--subtask-tokens", type=int, default=12)
     p.add_argument("--no-unroll", action="store_true")
     p.add_argument("--skip-infer", action="store_true")
+    p.add_argument("--fns", default="sample_actions,prefill,infer", help="comma list, in this order")
+    p.add_argument("--layers", default=None, help="unstacked,stacked (default: unstacked when unrolled)")
+    p.add_argument("--budget-s", type=float, default=None, help="skip what starts after this many seconds")
     p.add_argument("--tag", default="")
     args = p.parse_args()
+    start = time.perf_counter()
+    layouts = (args.layers or ("stacked" if args.no_unroll else "unstacked")).split(",")
+    if set(layouts) - {"stacked", "unstacked"}:
+        raise ValueError(f"--layers: expected a comma list of stacked / unstacked, got {args.layers!r}")
     cfg = zoo.config(args.config)
     cfg = dataclasses.replace(cfg, dtype="bfloat16", attn_impl=args.attn, unroll=not args.no_unroll)
     if args.image_size:
@@ -149,30 +176,46 @@ def main():
     if args.config == "pi05":
         cfg = dataclasses.replace(cfg, max_token_len=200)
     print(
-        f"device {common.device_name()}  config {cfg.name}  attn {args.attn}  unroll {cfg.unroll}", flush=True
+        f"device {common.device_name()}  config {cfg.name}  attn {args.attn}  unroll {cfg.unroll}  "
+        f"layers {layouts}",
+        flush=True,
     )
-    model = inference.random_model(cfg, jnp.bfloat16)
+    stacked = inference.random_model(cfg, jnp.bfloat16)
     n_prompt = min(200, cfg.max_token_len)
     obs = inference.observation(cfg, 1, n_prompt)
     noise = jr.normal(jr.key(2), (1, cfg.action_horizon, cfg.action_dim), jnp.float32)
-    fns = {
-        "sample_actions": jax.jit(lambda m, o, n: pi05.sample_actions(m, o, noise=n, num_steps=10)),
-        "prefill": jax.jit(lambda m, o, n: prefill(m, o)[2]),
+    k = args.subtask_tokens
+    all_fns = {
+        "sample_actions": lambda m, o, n: pi05.sample_actions(m, o, noise=n, num_steps=10),
+        "prefill": lambda m, o, n: prefill(m, o)[2],
+        "infer": lambda m, o, n: (
+            pi05.infer(m, o, max_subtask_tokens=k, eos_id=-1, noise=n, num_steps=10).actions
+        ),
     }
-    if not args.skip_infer:
-        k = args.subtask_tokens
-        fns["infer"] = jax.jit(
-            lambda m, o, n: pi05.infer(m, o, max_subtask_tokens=k, eos_id=-1, noise=n, num_steps=10).actions
-        )
-    results = {"config": cfg.name, "attn": args.attn, "unroll": cfg.unroll}
-    for name, fn in fns.items():
-        t0 = time.perf_counter()
-        compiled = fn.lower(model, obs, noise).compile()
-        print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s", flush=True)
-        results[name] = r = profile(compiled, (model, obs, noise), args.calls)
-        r["compile_s"] = time.perf_counter() - t0
-        show(name, r)
-        common.save(f"profile_{jax.devices()[0].platform}{args.tag}", results)
+    names = [f for f in args.fns.split(",") if not (args.skip_infer and f == "infer")]
+    if set(names) - set(all_fns):
+        raise ValueError(f"--fns: expected names from {sorted(all_fns)}, got {args.fns!r}")
+    results = {"config": cfg.name, "attn": args.attn, "unroll": cfg.unroll, "layers": layouts}
+    # Unstacked: once, eagerly (a one-off copy of the layer weights into per-layer buffers).
+    models = {lay: pi05.unstack_layers(stacked) if lay == "unstacked" else stacked for lay in layouts}
+    # Function-major: each function's layouts back to back, so a --budget-s cut keeps matched pairs.
+    for name in names:
+        for j, layout in enumerate(layouts):
+            key = name if j == 0 else f"{name}[{layout}]"
+            if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
+                print(f"{key}: skipped (past --budget-s {args.budget_s:.0f} s)", flush=True)
+                results.setdefault("skipped", []).append(key)
+                continue
+            model = models[layout]
+            t0 = time.perf_counter()
+            compiled = jax.jit(all_fns[name]).lower(model, obs, noise).compile()
+            print(f"{key}: compiled in {time.perf_counter() - t0:.1f} s", flush=True)
+            results[key] = r = profile(compiled, (model, obs, noise), args.calls)
+            r["compile_s"] = time.perf_counter() - t0
+            r["layers"] = layout
+            r["weight_copies"] = weight_copies(compiled)
+            show(key, r)
+            common.save(f"profile_{jax.devices()[0].platform}{args.tag}", results)
     print("saved", common.save(f"profile_{jax.devices()[0].platform}{args.tag}", results))
 
 
