@@ -165,11 +165,18 @@ PRESETS = {
         eval_tasks=("dishes_in_sink", "language_following"),
         demos=12,
         task_demos={"dishes_in_sink": 64, "language_following": 64},
-        weights={"ME": 4.0, "MM": 0.5, "CE": 0.5, "WD": 0.25, "VI": 0.5},
-        eval_episodes=16,
+        # A from-scratch ViT needs many scenes to localise items (64 demo scenes: it memorises them):
+        # 512 more scenes per Panda task recorded through the approach and grasp only, and fixture
+        # colours fixed (items, layout and light still vary), see README "main job".
+        palette="fixed",
+        openings={"dishes_in_sink": 512, "language_following": 512},
+        opening_share=2.0,
+        model=ModelSize(vision_width=64, vision_depth=2),
+        weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
+        eval_episodes=32,
         execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
         pretrain_steps=150,
-        posttrain_steps=1000,
+        posttrain_steps=1500,
         lr=1.5e-3,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps.

@@ -1,0 +1,102 @@
+"""How many scenes does the main job's small ViT need to find an item? A vision-only probe.
+
+    python scripts/probe_vision.py --scenes 64 --palette random
+    python scripts/probe_vision.py --scenes 1024 --palette fixed --width 64 --depth 2 --steps 1500
+
+Renders `--scenes` training scenes of `dishes_in_sink` (base camera, the tiny preset's 32 px) and 64
+unseen ones (split `eval`), and trains a from-scratch SigLIP of the given size with an attention-pooled
+linear head to regress the xy of the item nearest the robot (the one the scripted expert picks
+first). It prints the mean error on the training scenes and on the unseen ones against predicting the
+mean. Nothing of the VLA is involved: it isolates whether the pixels of that many scenes suffice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from pi05.siglip import Siglip, SiglipConfig
+from recipes import experiment
+
+
+def scenes(preset, split: str, n: int, seed: int):
+    """Base-camera images [n, s, s, 3] in [-1, 1] and the nearest item's xy [n, 2]."""
+    task = preset.make_task("dishes_in_sink", split=split)
+
+    def one(k):
+        s = task.reset(k)
+        pos = task.item_pos(s)[:, :2]
+        return task.images(s)[task.robot.base_camera], pos[jnp.argmin(jnp.linalg.norm(pos, axis=-1))]
+
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(seed), n))
+
+
+class Probe(eqx.Module):
+    vision: Siglip
+    query: jax.Array
+    head: eqx.nn.Linear
+
+    def __init__(self, cfg: SiglipConfig, *, key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        self.vision = Siglip(cfg, 64, key=k1)
+        self.query = jax.random.normal(k3, (64,)) * 0.1
+        self.head = eqx.nn.Linear(64, 2, key=k2)
+
+    def __call__(self, x):
+        t = self.vision(x)  # [b, patches, 64]
+        a = jax.nn.softmax(t @ self.query, -1)
+        return jax.vmap(self.head)((a[..., None] * t).sum(1))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=int, default=64)
+    ap.add_argument("--palette", default="random", choices=["random", "fixed"])
+    ap.add_argument("--patch", type=int, default=8)
+    ap.add_argument("--image-size", type=int, default=32)
+    ap.add_argument("--width", type=int, default=32)
+    ap.add_argument("--depth", type=int, default=1)
+    ap.add_argument("--steps", type=int, default=1000)
+    args = ap.parse_args()
+    p = dataclasses.replace(experiment.PRESETS["tiny"], image_size=args.image_size, palette=args.palette)
+    t0 = time.time()
+    x, y = scenes(p, "train", args.scenes, 0)
+    xe, ye = scenes(p, "eval", 64, 1)
+    print(f"rendered {args.scenes} + 64 scenes in {time.time() - t0:.0f} s")
+    mu, sd = y.mean(0), y.std(0)
+    cfg = SiglipConfig(
+        width=args.width, depth=args.depth, mlp_dim=4 * args.width, num_heads=max(1, args.width // 32),
+        patch_size=args.patch, image_size=args.image_size,
+    )  # fmt: skip
+    net = Probe(cfg, key=jax.random.key(0))
+    opt = optax.adamw(1e-3, weight_decay=1e-4)
+    state = opt.init(eqx.filter(net, eqx.is_array))
+
+    @eqx.filter_jit
+    def step(net, state, xb, yb):
+        loss, g = eqx.filter_value_and_grad(lambda m: jnp.mean((m(xb) - yb) ** 2))(net)
+        u, state = opt.update(g, state, eqx.filter(net, eqx.is_array))
+        return eqx.apply_updates(net, u), state, loss
+
+    def cm(net, xs, ys) -> float:
+        return float(jnp.mean(jnp.linalg.norm(net(xs) * sd + mu - ys, axis=-1)) * 100)
+
+    print(f"predicting the mean: {float(jnp.mean(jnp.linalg.norm(mu - ye, axis=-1)) * 100):.1f} cm on unseen")
+    rng = np.random.default_rng(0)
+    for i in range(args.steps + 1):
+        idx = rng.integers(0, args.scenes, 32)
+        net, state, loss = step(net, state, x[idx], (y[idx] - mu) / sd)
+        if i % max(1, args.steps // 5) == 0:
+            print(f"step {i:5d}  loss {float(loss):.3f}  train {cm(net, x[:64], y[:64]):.1f} cm  "
+                  f"unseen {cm(net, xe, ye):.1f} cm", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
