@@ -176,7 +176,7 @@ PRESETS = {
         eval_episodes=32,
         execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
         pretrain_steps=150,
-        posttrain_steps=1500,
+        posttrain_steps=2200,
         lr=1.5e-3,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps.
