@@ -203,7 +203,7 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
             # Different seed, so different scenes; long enough for a full chunk at each kept frame.
             t_open = preset.make_task(task_name, horizon=preset.opening_steps + preset.action_horizon)
             o_eps, o_init = experiment_control.generate_demos(t_open, n_open, seed=seed + 500)
-            openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", trim=False)
+            openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", full=False)
             write_episodes(data_dir / f"{kind}-{task_name}-open", openings)
             web += o_web
         write_episodes(data_dir / f"{kind}-{task_name}", episodes)
@@ -228,17 +228,18 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
     return meta
 
 
-def _record(task, eps: list[dict], initial, preset, where: str, *, trim: bool = True):
-    """Episodes (done tails trimmed), VI segments and WD items of one batch of expert rollouts."""
+def _record(task, eps: list[dict], initial, preset, where: str, *, full: bool = True):
+    """Episodes, VI segments and WD items of one batch of expert rollouts. `full=False` (openings,
+    cut mid-task): no done tail to trim and no VI segments."""
     import jax
 
     layout, qpos0 = initial.layout, np.asarray(initial.data.qpos)
     episodes, vi, web = [], [], []
     for i, d in enumerate(eps):
         ep = Episode.from_dict(d, where=f"{where}[{i}]")
-        ep = trim_done(ep, keep=preset.keep_done) if trim else ep
+        ep = trim_done(ep, keep=preset.keep_done) if full else ep
         episodes.append(ep)
-        for a, b, text in _segments(ep.subtasks or []):
+        for a, b, text in _segments(ep.subtasks or []) if full else ():
             vi.append(
                 dataclasses.replace(
                     ep,
