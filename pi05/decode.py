@@ -109,6 +109,31 @@ class Inferred(eqx.Module):
     actions: Float[Array, "b h a"]
 
 
+def subtask_velocity(
+    model: VLA,
+    obs: Observation,
+    *,
+    max_subtask_tokens: int,
+    eos_id: int,
+    temperature: float = 0.0,
+    key: PRNGKeyArray | None = None,
+):
+    """Decode the subtask, then return `(generated, velocity)`: the expert's velocity field over the
+    decoding cache, seeing what it sees in training (the expert-visible prompt and the decoded subtask).
+    The flow integration is the caller's (`infer`: Euler; `pi05.rtc.infer`: guided)."""
+    gen = generate(
+        model, obs, max_new_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=key
+    )
+    prefix_visible = (
+        obs.token_mask if obs.token_expert_mask is None else obs.token_expert_mask & obs.token_mask
+    )
+    n_img = gen.cache_mask.shape[1] - obs.tokens.shape[1] - max_subtask_tokens
+    visible = jnp.concatenate(
+        [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
+    )
+    return gen, cached_velocity(model, obs, gen.cache, visible, gen.next_position)
+
+
 def infer(
     model: VLA,
     obs: Observation,
@@ -125,19 +150,9 @@ def infer(
     b = obs.batch_size
     kgen, knoise = (None, None) if key is None else jr.split(key)
     noise = initial_noise(model, b, knoise, noise, "infer")
-    gen = generate(
-        model, obs, max_new_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=kgen
+    gen, velocity = subtask_velocity(
+        model, obs, max_subtask_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=kgen
     )
-    # The expert sees what it sees in training: the expert-visible prompt and the decoded subtask.
-    prefix_visible = (
-        obs.token_mask if obs.token_expert_mask is None else obs.token_expert_mask & obs.token_mask
-    )
-    n_img = gen.cache_mask.shape[1] - obs.tokens.shape[1] - max_subtask_tokens
-    visible = jnp.concatenate(
-        [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
-    )
-
-    velocity = cached_velocity(model, obs, gen.cache, visible, gen.next_position)
     mods = flow_modulations(model, b, num_steps)
     actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)
     return Inferred(gen.tokens, gen.lengths, actions)

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
+from pi05 import decode as _decode
 from pi05 import flow
 from pi05 import vla as _vla
 
@@ -43,6 +44,7 @@ __all__ = [
     "align_previous",
     "guidance_weight",
     "guided_integrate",
+    "infer",
     "sample_actions",
     "soft_mask",
 ]
@@ -151,19 +153,55 @@ def sample_actions(
     `delay ≤ i < overlap` are softly guided, later ones are free. Needs 0 ≤ delay ≤ overlap ≤ H (checked
     when the values are concrete).
     """
+    _check_prev(model, obs, prev, delay, overlap)
+    noise = _vla.initial_noise(model, obs.batch_size, key, noise, "rtc.sample_actions")
+    prefix, _, cache = _vla.prefill(model, obs)
+    velocity = _vla.cached_velocity(model, obs, cache, prefix.expert_mask, prefix.expert_start)
+    return _guided(model, velocity, noise, prev, delay, overlap, beta, num_steps, dim_mask)
+
+
+def _guided(model, velocity, noise, prev, delay, overlap, beta, num_steps, dim_mask):
+    prev = prev.astype(jnp.float32)
+    weights = soft_mask(model.config.action_horizon, delay, overlap)
+    x = guided_integrate(velocity, noise, prev, weights, beta=beta, num_steps=num_steps, dim_mask=dim_mask)
+    frozen = jnp.arange(model.config.action_horizon) < jnp.asarray(delay, jnp.int32)
+    return jnp.where(frozen[None, :, None], prev, x)
+
+
+def _check_prev(model: _vla.VLA, obs: _vla.Observation, prev, delay, overlap) -> None:
     cfg = model.config
     shape = (obs.batch_size, cfg.action_horizon, cfg.action_dim)
     if prev.shape != shape:
         raise ValueError(f"prev: expected shape {shape} (batch, horizon, action_dim), got {prev.shape}")
     _check_window(delay, overlap, cfg.action_horizon)
-    noise = _vla.initial_noise(model, obs.batch_size, key, noise, "rtc.sample_actions")
-    prefix, _, cache = _vla.prefill(model, obs)
-    velocity = _vla.cached_velocity(model, obs, cache, prefix.expert_mask, prefix.expert_start)
-    prev = prev.astype(jnp.float32)
-    weights = soft_mask(cfg.action_horizon, delay, overlap)
-    x = guided_integrate(velocity, noise, prev, weights, beta=beta, num_steps=num_steps, dim_mask=dim_mask)
-    frozen = jnp.arange(cfg.action_horizon) < jnp.asarray(delay, jnp.int32)
-    return jnp.where(frozen[None, :, None], prev, x)
+
+
+def infer(
+    model: _vla.VLA,
+    obs: _vla.Observation,
+    prev: Float[Array, "b h a"],
+    *,
+    delay: Int[ArrayLike, ""],
+    overlap: Int[ArrayLike, ""],
+    max_subtask_tokens: int,
+    eos_id: int,
+    beta: Float[ArrayLike, ""] = 5.0,
+    key: PRNGKeyArray | None = None,
+    noise: Float[Array, "b h a"] | None = None,
+    num_steps: int = 10,
+    temperature: float = 0.0,
+    dim_mask: Bool[Array, " a"] | None = None,
+) -> _decode.Inferred:
+    """Hierarchical inference (`pi05.infer`) with real-time chunking: the subtask is decoded as usual,
+    then the chunk is sampled by guided integration against `prev` (see `sample_actions`)."""
+    _check_prev(model, obs, prev, delay, overlap)
+    kgen, knoise = (None, None) if key is None else jax.random.split(key)
+    noise = _vla.initial_noise(model, obs.batch_size, knoise, noise, "rtc.infer")
+    gen, velocity = _decode.subtask_velocity(
+        model, obs, max_subtask_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=kgen
+    )
+    actions = _guided(model, velocity, noise, prev, delay, overlap, beta, num_steps, dim_mask)
+    return _decode.Inferred(gen.tokens, gen.lengths, actions)
 
 
 def _check_window(delay, overlap, horizon: int) -> None:

@@ -1,6 +1,7 @@
 """The `pi05` console script.
 
 pi05 run [--preset tiny|small|base] [--out runs/NAME] [--compare NAME ...]   # the main job
+pi05 latency --run DIR [--delay D --execute S]   # sync vs naive vs RTC under an injected delay
 pi05 tour [--out DIR]        # a one-minute model tour on the CPU
 pi05 zoo [NAME ...]          # parameter counts of the named VLAs
 pi05 robots                  # the registered robots (`python -m embodiments list`)
@@ -160,6 +161,13 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--steps-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--data-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--no-video", action="store_true")
+    la = sub.add_parser("latency", help="a trained run under injected inference delay: sync / naive / RTC")
+    la.add_argument("--run", required=True, help="a finished `pi05 run` directory")
+    la.add_argument("--tasks", nargs="*", default=None, help="default: the preset's eval tasks")
+    la.add_argument("--delay", type=int, default=None, help="control steps (default: horizon // 3)")
+    la.add_argument("--execute", type=int, default=None, help="steps per inference (default: horizon // 2)")
+    la.add_argument("--episodes", type=int, default=None, help="default: the preset's eval episodes")
+    la.add_argument("--beta", type=float, default=5.0, help="RTC guidance clip")
     t = sub.add_parser("tour", help="a quick model tour (CPU, under a minute)")
     t.add_argument("--out", default="runs/tour")
     z = sub.add_parser("zoo", help="parameter counts of the named VLAs")
@@ -173,6 +181,18 @@ def main(argv: list[str] | None = None) -> None:
         p = experiment.preset(a.preset).scaled(a.steps_scale, a.data_scale)
         res = experiment.run(p, a.out, tuple(a.compare), video=not a.no_video)
         print(Path(res["report"]).read_text())
+    elif a.cmd == "latency":
+        from recipes import experiment_latency
+
+        res = experiment_latency.run(
+            a.run,
+            tasks=tuple(a.tasks) if a.tasks else None,
+            delay=a.delay,
+            execute=a.execute,
+            episodes=a.episodes,
+            beta=a.beta,
+        )
+        print((Path(res["dir"]) / "latency.md").read_text())
     elif a.cmd == "tour":
         tour(a.out)
     elif a.cmd == "zoo":

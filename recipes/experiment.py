@@ -115,6 +115,20 @@ class Preset:
         if not 1 <= self.execute <= self.action_horizon:
             raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
 
+    @classmethod
+    def from_dict(cls, d: dict) -> Preset:
+        """The inverse of `dataclasses.asdict` (what `run` writes to ``preset.json``)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"Preset.from_dict: unknown fields {unknown}")
+        d = dict(d)
+        d["tasks"] = tuple(tuple(t) for t in d["tasks"])
+        d["eval_tasks"] = tuple(d["eval_tasks"])
+        if "model" in d:
+            d["model"] = ModelSize(**d["model"])
+        return cls(**d)
+
     def demos_for(self, task: str) -> int:
         return self.task_demos.get(task, self.demos)
 

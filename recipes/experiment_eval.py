@@ -47,12 +47,53 @@ def _flat(model, obs, key, steps: int):
     return pi05.sample_actions(model, obs, key=key, num_steps=steps)
 
 
+@eqx.filter_jit
+def _hierarchical_rtc(
+    model, obs, key, prev, delay, overlap, beta, dim_mask, n_sub: int, steps: int, eos: int
+):
+    from pi05 import rtc
+
+    out = rtc.infer(
+        model, obs, prev, delay=delay, overlap=overlap, beta=beta, max_subtask_tokens=n_sub, eos_id=eos,
+        key=key, num_steps=steps, dim_mask=dim_mask,
+    )  # fmt: skip
+    return out.actions, out.subtask, out.subtask_lengths
+
+
+@eqx.filter_jit
+def _flat_rtc(model, obs, key, prev, delay, overlap, beta, dim_mask, steps: int):
+    from pi05 import rtc
+
+    return rtc.sample_actions(
+        model, obs, prev, delay=delay, overlap=overlap, beta=beta, key=key, num_steps=steps, dim_mask=dim_mask
+    )
+
+
 class VLAPolicy:
     """A trained VLA as a `recipes.evaluate` policy for one task (host backend: prompts are strings)."""
 
-    def __init__(self, model, layout, stats: dict, task, *, mode: str, state_in_prompt: bool, preset):
+    def __init__(
+        self,
+        model,
+        layout,
+        stats: dict,
+        task,
+        *,
+        mode: str,
+        state_in_prompt: bool,
+        preset,
+        chunk: int | None = None,
+        beta: float = 5.0,
+    ):
+        """`chunk`: actions returned per call (default `preset.execute`; the whole horizon for
+        `recipes.latency.DelayedPolicy`); `beta`: the RTC guidance clip when a call passes `prev`."""
         if mode not in ("hierarchical", "flat"):
             raise ValueError(f"VLAPolicy.mode: expected 'hierarchical' or 'flat', got {mode!r}")
+        horizon = model.config.action_horizon
+        self.chunk = preset.execute if chunk is None else chunk
+        if not 1 <= self.chunk <= horizon:
+            raise ValueError(f"VLAPolicy.chunk: expected 1..{horizon} (the action horizon), got {self.chunk}")
+        self.beta = beta
         self.model, self.layout, self.task, self.mode = model, layout, task, mode
         self.state_in_prompt, self.preset = state_in_prompt, preset
         st = stats[task.robot.name]
@@ -89,30 +130,55 @@ class VLAPolicy:
             token_expert_mask=tb.token_expert_mask,
         )
 
-    def __call__(self, obs: dict, key) -> np.ndarray:
+    def model_chunk(self, chunk: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """The inverse of the output path: a robot-space absolute ``[B, H, A_task]`` chunk in the model's
+        normalised, state-relative, zero-padded ``[B, H, action_dim]`` space (RTC's `prev`)."""
+        from pi05.data.transforms import quantile_normalize
+
+        rel = np.array(chunk, np.float32, copy=True)
+        rel[..., self.rel] -= np.asarray(state, np.float32)[:, None, self.rel]
+        a = quantile_normalize(rel, self.a01, self.a99)
+        pad = self.model.config.action_dim - a.shape[-1]
+        return np.pad(a, ((0, 0), (0, 0), (0, pad))).astype(np.float32)
+
+    def __call__(self, obs: dict, key, prev=None, delay: int = 0, overlap: int = 0) -> np.ndarray:
+        """One chunk for the batch. With `prev` (robot space, already in this call's frame: see
+        `pi05.rtc.align_previous`) the chunk is sampled by real-time chunking against it."""
         from pi05.data.transforms import quantile_unnormalize
 
         state = np.asarray(obs["state"], np.float32)
         o = self.observation({k: np.asarray(v) for k, v in obs["images"].items()}, state, list(obs["prompt"]))
+        p = self.preset
+        if prev is not None:
+            mp = jnp.asarray(self.model_chunk(np.asarray(prev), state))
+            dims = jnp.arange(self.model.config.action_dim) < self.task.action_dim
+            rtc_args = (mp, jnp.int32(delay), jnp.int32(overlap), jnp.float32(self.beta), dims)
         if self.mode == "hierarchical":
-            p = self.preset
-            actions, sub, lengths = _hierarchical(
-                self.model, o, key, p.max_subtask_tokens, p.flow_steps, self.layout.text.eos_id
-            )
+            eos = self.layout.text.eos_id
+            if prev is None:
+                actions, sub, lengths = _hierarchical(
+                    self.model, o, key, p.max_subtask_tokens, p.flow_steps, eos
+                )
+            else:
+                actions, sub, lengths = _hierarchical_rtc(
+                    self.model, o, key, *rtc_args, p.max_subtask_tokens, p.flow_steps, eos
+                )
             sub, lengths = np.asarray(sub), np.asarray(lengths)
-            text, eos = self.layout.text, self.layout.text.eos_id
+            text = self.layout.text
             ids = [
                 [int(t) for t in row[:n] if t != eos and t < text.vocab_size]
                 for row, n in zip(sub, lengths, strict=True)
             ]
             self.subtasks.append([text.decode(i) for i in ids])
+        elif prev is None:
+            actions = _flat(self.model, o, key, p.flow_steps)
         else:
-            actions = _flat(self.model, o, key, self.preset.flow_steps)
+            actions = _flat_rtc(self.model, o, key, *rtc_args, p.flow_steps)
         a = np.asarray(actions)[..., : self.task.action_dim]
         if not np.isfinite(a).all():
             raise FloatingPointError(f"{self.task.config.name}: the model produced non-finite actions")
         chunk = experiment_data.to_absolute(quantile_unnormalize(a, self.a01, self.a99), state, self.rel)
-        return chunk[:, : self.preset.execute]
+        return chunk[:, : self.chunk]
 
 
 def summarise(rubric: dict) -> dict[str, Any]:

@@ -114,9 +114,13 @@ class DelayedPolicy:
         return out
 
     def metrics(self) -> dict[str, float]:
+        """Per episode (the batch runs in lockstep): calls, stalled control steps and their share of
+        the steps executed, and the mean chunk-boundary jump."""
+        executed = self.calls * self.config.eval_execute
         return {
             "calls": self.calls,
             "stall_steps": self.stalls,
+            "stall_fraction": self.stalls / executed if executed else 0.0,
             "boundary_jump": float(np.mean(self.jumps)) if self.jumps else 0.0,
         }
 
@@ -124,7 +128,7 @@ class DelayedPolicy:
 def compare(
     make_inner: Callable[[], Callable[..., Any]],
     *,
-    task: str = "dishes_in_sink",
+    task: str | Any = "dishes_in_sink",
     delay: int,
     execute: int,
     n_episodes: int = 8,
@@ -132,20 +136,26 @@ def compare(
     modes: Sequence[Mode] = ("sync", "naive", "rtc"),
     tokenize: Callable | None = None,
     seed: int = 0,
+    split: str = "eval",
+    image_size: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Run the evaluator (host backend) once per mode on the same episodes; summary + latency metrics."""
+    """Run the evaluator (host backend) once per mode on the same episodes; summary + latency metrics.
+
+    `task`: a household task name (joint control, `household.make`) or a task object (e.g. the main
+    job's end-effector task from `Preset.make_task`)."""
     from embodiments.sim import household
     from recipes import evaluate
 
-    t = household.make(task)
+    t = household.make(task) if isinstance(task, str) else task
     hold = list(range(3)) if t.robot.holonomic_base else []
     rows = []
     for mode in modes:
         lc = LatencyConfig(mode=mode, delay=delay, execute=execute)
         pol = DelayedPolicy(make_inner(), lc, hold_dims=hold)
+        extra = {} if image_size is None else {"image_size": image_size}
         cfg = evaluate.EvalConfig(
-            task=task, n_episodes=n_episodes, execute=lc.eval_execute, backend="host", seed=seed,
-            horizon=horizon, video_episodes=0,
+            task=t.config.name, n_episodes=n_episodes, execute=lc.eval_execute, backend="host", seed=seed,
+            horizon=horizon, video_episodes=0, split=split, **extra,
         )  # fmt: skip
         result = evaluate.run(cfg, pol, tokenize=tokenize, task=t)
         rows.append({"mode": mode, "delay": delay, "execute": execute, **evaluate.summarise(result),

@@ -84,6 +84,52 @@ def test_main_job_resumes_without_redoing_stages(short_run):
     assert (out / "train/pi05/posttrain/model.eqx").stat().st_mtime == mtime
 
 
+def test_latency_modes_on_the_trained_run(short_run):
+    """`pi05 latency` on the short run: every mode, the same scenes, stalls only where they belong."""
+    from recipes import experiment_latency
+
+    p, out, _ = short_run
+    assert experiment.Preset.from_dict(json.loads((out / "preset.json").read_text())) == p
+    res = experiment_latency.run(out, episodes=2, delay=2, execute=3, progress=False)
+    rows = {r["label"]: r for r in res["rows"]}
+    assert list(rows) == ["no delay", "sync", "naive", "rtc"]
+    assert rows["no delay"]["stall_steps"] == 0
+    # sync stalls d steps every call; the asynchronous modes only on the first call
+    assert rows["sync"]["stall_steps"] == 2 * rows["sync"]["calls"]
+    assert rows["naive"]["stall_steps"] == rows["rtc"]["stall_steps"] == 2
+    assert all(0.0 <= r["progress"] <= 1.0 and r["n"] == 2 for r in rows.values())
+    for name in ("latency.json", "latency.md", "latency.png"):
+        assert (out / "latency" / name).exists()
+    with pytest.raises(ValueError, match="--execute"):
+        experiment_latency.run(out, delay=6, execute=6, progress=False)
+
+
+def test_policy_model_chunk_inverts_the_output_path(short_run):
+    """RTC's `prev` goes back into model space exactly: normalise(relative(absolute(a))) == a."""
+    from pi05.data.transforms import quantile_unnormalize
+    from recipes import experiment_latency
+
+    p, out, _ = short_run
+    _, model, layout, stats = experiment_latency.load_run(out)
+    for name in ("dishes_in_sink", "laundry_in_basket"):  # EE Panda (no relative dims), joint TIAGo
+        task = p.make_task(name)
+        pol = experiment_eval.VLAPolicy(
+            model, layout, stats, task, mode="flat", state_in_prompt=True, preset=p, chunk=p.action_horizon
+        )
+        rng = np.random.default_rng(0)
+        a = rng.uniform(-1, 1, (2, p.action_horizon, task.action_dim)).astype(np.float32)
+        state = rng.normal(size=(2, task.action_dim)).astype(np.float32)
+        absolute = experiment_data.to_absolute(quantile_unnormalize(a, pol.a01, pol.a99), state, pol.rel)
+        back = pol.model_chunk(absolute, state)
+        assert back.shape == (2, p.action_horizon, model.config.action_dim)
+        np.testing.assert_allclose(back[..., : task.action_dim], a, atol=1e-5)
+        np.testing.assert_array_equal(back[..., task.action_dim :], 0.0)
+    with pytest.raises(ValueError, match=r"VLAPolicy\.chunk"):
+        experiment_eval.VLAPolicy(
+            model, layout, stats, task, mode="flat", state_in_prompt=True, preset=p, chunk=99
+        )
+
+
 def test_chunk_relative_round_trip():
     rng = np.random.default_rng(0)
     rel = experiment_data.relative_dims(12, holonomic=True)

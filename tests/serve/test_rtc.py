@@ -134,6 +134,28 @@ def test_model_rtc_frozen_prefix_and_beta_zero(model_obs):
         rtc.sample_actions(model, obs, prev, delay=8, overlap=7, noise=noise)
 
 
+def test_hierarchical_rtc_matches_infer_at_beta_zero(model_obs):
+    model, obs = model_obs
+    cfg = model.config
+    shape = (obs.batch_size, cfg.action_horizon, cfg.action_dim)
+    noise = jax.random.normal(jax.random.key(6), shape)
+    prev = jax.random.normal(jax.random.key(7), shape)
+    kw = dict(max_subtask_tokens=4, eos_id=1, noise=noise, key=jax.random.key(8))
+    plain = jax.jit(lambda o: pi05.infer(model, o, **kw))(obs)
+    guided = jax.jit(
+        lambda o, p, beta: rtc.infer(model, o, p, delay=3, overlap=7, beta=beta, **kw)  # type: ignore[arg-type]
+    )
+    out0 = guided(obs, prev, 0.0)
+    np.testing.assert_array_equal(out0.subtask, plain.subtask)  # the same decoded subtask
+    np.testing.assert_array_equal(out0.actions[:, :3], prev[:, :3])
+    np.testing.assert_allclose(out0.actions[:, 3:], plain.actions[:, 3:], atol=1e-5)
+    out = guided(obs, prev, 5.0)
+    gap = lambda a: float(jnp.mean(jnp.abs(a[:, 3:7] - prev[:, 3:7])))
+    assert gap(out.actions) < 0.8 * gap(plain.actions)
+    with pytest.raises(ValueError, match="delay <= overlap"):
+        rtc.infer(model, obs, prev, delay=5, overlap=2, max_subtask_tokens=2, eos_id=1, noise=noise)
+
+
 def test_rtc_config_validation():
     with pytest.raises(ValueError, match="beta"):
         rtc.RTCConfig(beta=-1.0)
