@@ -70,26 +70,64 @@ def forward_flops(cfg) -> float:
     return flops + 2.0 * (length - 1) * cfg.backbone.width * cfg.vocab_size  # logits of the CE
 
 
-def main():
-    p = argparse.ArgumentParser()
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The options shared with benchmarks/train_memory.py (same names, same meaning)."""
     p.add_argument("--config", default="pi05")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lora", action="store_true")
     p.add_argument("--remat", default="full", choices=["none", "full", "dots"])
     p.add_argument("--image-size", type=int, default=None)
-    p.add_argument("--steps", type=int, default=10)
     p.add_argument("--no-ema", action="store_true")
     p.add_argument("--mu-bf16", action="store_true")
     p.add_argument("--bf16-grads", action="store_true")
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
     p.add_argument("--tag", default="")
-    args = p.parse_args()
 
+
+LORA_RULES = (
+    LoRARule(pattern=r"llm\.blocks\.streams\.0\.(q|kv|o|mlp\.gating|mlp\.linear)$", rank=16, alpha=16.0),
+    LoRARule(pattern=r"llm\.blocks\.streams\.1\.(q|kv|o|mlp\.gating|mlp\.linear)$", rank=32, alpha=32.0),
+)
+
+
+def model_config(args):
     cfg = dataclasses.replace(
         zoo.config(args.config), remat=args.remat, dtype="bfloat16", attn_impl=args.attn
     )
     if args.image_size:
         cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, image_size=args.image_size))
+    return cfg
+
+
+def prepare_model(model, args):
+    """openpi-style LoRA: only the adapters train; the frozen base is stored in bfloat16."""
+    if args.lora:
+        model = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if eqx.is_inexact_array(x) else x, model)
+    return model
+
+
+def train_config(args) -> TrainConfig:
+    return TrainConfig(
+        optim=OptimConfig(
+            warmup_steps=10,
+            decay_steps=1000,
+            ema_decay=None if args.no_ema else 0.99,
+            mu_dtype="bfloat16" if args.mu_bf16 else None,
+        ),
+        compute_dtype="bfloat16",
+        lora=LORA_RULES if args.lora else (),
+        train_only=(r"^(a|b)\.\d+$",) if args.lora else None,
+        grads_in_compute_dtype=args.bf16_grads,
+    )
+
+
+def main():
+    p = argparse.ArgumentParser()
+    add_args(p)
+    p.add_argument("--steps", type=int, default=10)
+    args = p.parse_args()
+
+    cfg = model_config(args)
     gpu = jax.devices()[0].platform == "gpu"
     ceil = common.ceilings() if gpu else common.ceilings(n=1024, copy_gb=0.25)
     print(
@@ -100,33 +138,8 @@ def main():
     print(f"ceilings: {ceil['matmul_bf16_tflops']:.0f} TFLOP/s, {ceil['copy_tb_s']:.2f} TB/s", flush=True)
 
     model = eqx.filter_jit(lambda k: zoo.build(cfg, key=k))(jr.key(0))
-    rules = ()
-    freeze: tuple[str, ...] = ()
-    if args.lora:
-        rules = (
-            LoRARule(
-                pattern=r"llm\.blocks\.streams\.0\.(q|kv|o|mlp\.gating|mlp\.linear)$", rank=16, alpha=16.0
-            ),
-            LoRARule(
-                pattern=r"llm\.blocks\.streams\.1\.(q|kv|o|mlp\.gating|mlp\.linear)$", rank=32, alpha=32.0
-            ),
-        )
-        freeze = ()
-        # openpi-style LoRA: only the adapters train; the frozen base is stored in bfloat16.
-        model = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if eqx.is_inexact_array(x) else x, model)
-    tcfg = TrainConfig(
-        optim=OptimConfig(
-            warmup_steps=10,
-            decay_steps=1000,
-            ema_decay=None if args.no_ema else 0.99,
-            mu_dtype="bfloat16" if args.mu_bf16 else None,
-        ),
-        compute_dtype="bfloat16",
-        lora=rules,
-        freeze=freeze,
-        train_only=(r"^(a|b)\.\d+$",) if args.lora else None,
-        grads_in_compute_dtype=args.bf16_grads,
-    )
+    model = prepare_model(model, args)
+    tcfg = train_config(args)
     loss_fn = losses.vla_loss(ce_weight=1.0, flow_weight=10.0)
     trainer = Trainer(model, loss_fn, tcfg)
     state = trainer.init(donate=True)  # one copy of the weights on the device

@@ -9,7 +9,7 @@ Public names::
 from pi05.train.checkpoint import Checkpointer
 from pi05.train.filters import count_params, leaf_paths, trainable_mask
 from pi05.train.loop import FitResult, LoopConfig, fit
-from pi05.train.lora import LoRA, LoRARule, add_lora, materialize
+from pi05.train.lora import LoRA, LoRARule, LoRAWeight, add_lora, lazy, materialize
 from pi05.train.optim import OptimConfig, optimizer, schedule
 from pi05.train.sharding import init_distributed, make_mesh
 from pi05.train.step import TrainConfig, Trainer, TrainState
@@ -19,6 +19,7 @@ __all__ = [
     "FitResult",
     "LoRA",
     "LoRARule",
+    "LoRAWeight",
     "LoopConfig",
     "OptimConfig",
     "TrainConfig",
@@ -28,6 +29,7 @@ __all__ = [
     "count_params",
     "fit",
     "init_distributed",
+    "lazy",
     "leaf_paths",
     "make_mesh",
     "materialize",

@@ -3,10 +3,14 @@
 ``add_lora(model, rules, key=...)`` wraps a model in ``LoRA``: the base weights stay as they are and
 each weight whose dotted path matches a rule gets a pair of factors ``a [..., in, r]`` (random) and
 ``b [..., r, out]`` (zeros, so the wrapped model starts equal to the base). ``materialize`` returns
-the base model with every matched weight replaced by ``W + (alpha / r) · a @ b``; the train step
-calls it inside the differentiated function, so gradients reach the factors and the frozen ``W``
-stays untouched. Leading axes (stacked / scanned layers, heads) are batch axes of the product; the
-two axes that form the matrix are given per rule (default the last two).
+the base model with every matched weight replaced by ``W + (alpha / r) · a @ b`` (for inference and
+export). The train step instead calls ``lazy``: every matched weight becomes a ``LoRAWeight`` that the
+model reads like the array it replaces (``.astype``, ``.shape``) and that merges only when read. A
+stacked weight is read inside the layer scan, one layer at a time, so neither the merged stack nor
+its cotangent (each the size of the frozen base: 4 GB for Gemma 2B's blocks in bfloat16) is ever
+held whole; the gradient reaches the factors and the frozen ``W`` stays untouched. Leading axes
+(stacked / scanned layers, heads) are batch axes of the product; the two axes that form the matrix
+are given per rule (default the last two; stored negative, so slicing a leading axis keeps them).
 
 Rank and alpha are per rule, so each token stream (``llm`` vs ``expert``) gets its own.
 """
@@ -61,6 +65,18 @@ class LoRA(eqx.Module):
     scales: tuple[float, ...] = eqx.field(static=True)
     axes: tuple[tuple[int, int], ...] = eqx.field(static=True)
 
+    def lazy(self) -> PyTree:
+        """The base model with each wrapped weight replaced by its ``LoRAWeight`` (merged when read)."""
+        index = {p: i for i, p in enumerate(self.paths)}
+
+        def f(path, w):
+            i = index.get(path_str(path))
+            if i is None:
+                return w
+            return LoRAWeight(w, self.a[i], self.b[i], self.scales[i], _negative(self.axes[i], w.ndim))
+
+        return jax.tree_util.tree_map_with_path(f, self.base)
+
     def merged(self) -> PyTree:
         index = {p: i for i, p in enumerate(self.paths)}
 
@@ -78,6 +94,46 @@ class LoRA(eqx.Module):
     def frozen_patterns(self) -> tuple[str, ...]:
         """Regexes (over the wrapper's paths) that freeze exactly the wrapped base weights."""
         return tuple("^base\\." + re.escape(p) + "$" for p in self.paths)
+
+
+def _negative(axes: tuple[int, int], ndim: int) -> tuple[int, int]:
+    return (axes[0] - ndim if axes[0] >= 0 else axes[0], axes[1] - ndim if axes[1] >= 0 else axes[1])
+
+
+class LoRAWeight(eqx.Module):
+    """A frozen weight and its factors, standing in for the weight: ``astype`` returns the merged array.
+
+    Model code reads weights as ``w.astype(activation_dtype)`` (see ``pi05.nn.layers``), so this is the
+    one point where the merge happens: inside whatever scan / remat region reads the weight.
+    """
+
+    w: jax.Array
+    a: jax.Array
+    b: jax.Array
+    scale: float = eqx.field(static=True)
+    axes: tuple[int, int] = eqx.field(static=True)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.w.shape
+
+    @property
+    def ndim(self) -> int:
+        return self.w.ndim
+
+    @property
+    def dtype(self):
+        return self.w.dtype
+
+    def astype(self, dtype) -> jax.Array:
+        # The product accumulates in float32 and is rounded once, to the compute dtype.
+        delta = jnp.matmul(self.a, self.b, preferred_element_type=jnp.float32)
+        delta = jnp.moveaxis(delta * jnp.float32(self.scale), (-2, -1), self.axes)
+        return (self.w.astype(jnp.float32) + delta).astype(dtype)
+
+    def __jax_array__(self) -> jax.Array:
+        # Any other use as an array (``x @ w``, ``jnp.einsum``) sees the merged weight in its own dtype.
+        return self.astype(self.w.dtype)
 
 
 def add_lora(model: PyTree, rules: Sequence[LoRARule], *, key: jax.Array) -> LoRA:
@@ -117,5 +173,10 @@ def add_lora(model: PyTree, rules: Sequence[LoRARule], *, key: jax.Array) -> LoR
 
 
 def materialize(model: PyTree) -> PyTree:
-    """The model the loss sees: LoRA merged in where present, else the model itself."""
+    """The model with LoRA merged into plain arrays where present (inference, export), else itself."""
     return model.merged() if isinstance(model, LoRA) else model
+
+
+def lazy(model: PyTree) -> PyTree:
+    """The model the train step's loss sees: ``LoRAWeight`` leaves (merged when read) where LoRA is."""
+    return model.lazy() if isinstance(model, LoRA) else model

@@ -142,7 +142,8 @@ class Trainer:
         low = dtype is not None and self.config.grads_in_compute_dtype
 
         def f(diff):
-            model = lora.materialize(eqx.combine(diff, nondiff, self.static))
+            # LoRA weights merge where the model reads them (per layer, inside the scan), not up front.
+            model = lora.lazy(eqx.combine(diff, nondiff, self.static))
             if dtype is not None:
                 model = cast_floating(model, jnp.dtype(dtype))
             loss, metrics = self.loss_fn(model, batch, key)
