@@ -115,7 +115,7 @@ def largest_buffers(path: Path | None, k: int) -> list[dict]:
     return rows[:k]
 
 
-_PEAK = re.compile(r"^((?:[│ ]   )*)[├└]── (.+?) \([\d.]+%, total: ([\d ]+) bytes")
+_PEAK = re.compile(r"^      ((?:[│ ]   )*)[├└]── (.+?) \([\d.]+%, total: ([\d ]+) bytes")
 
 
 def peak_breakdown(path: Path | None, k: int, min_gb: float = 0.2) -> dict:
@@ -133,7 +133,7 @@ def peak_breakdown(path: Path | None, k: int, min_gb: float = 0.2) -> dict:
         e = _PEAK.match(line)
         if not e:
             continue
-        depth = len(e.group(1)) // 4 - 1  # 0: the entry under main
+        depth = len(e.group(1)) // 4  # 0: an entry right under the entry computation
         name, size = e.group(2), int(e.group(3).replace(" ", ""))
         if depth == 0:
             if name.startswith("state."):
@@ -222,12 +222,7 @@ def main():
     p.add_argument("--modes", default="full,lora")
     p.add_argument("--depth", type=int, default=None, help="compile with N and 2N layers, extrapolate")
     p.add_argument("--top", type=int, default=12)
-    p.add_argument("--ce-chunk", type=int, default=None, help="override pi05.vla.CE_CHUNK (explore)")
     args = p.parse_args()
-    if args.ce_chunk:
-        import pi05.vla
-
-        pi05.vla.CE_CHUNK = args.ce_chunk
 
     print(
         f"{args.config}  batch {args.batch}  remat {args.remat}  attn {args.attn}  (CPU compile)", flush=True

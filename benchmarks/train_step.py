@@ -79,8 +79,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--no-ema", action="store_true")
     p.add_argument("--mu-bf16", action="store_true")
+    p.add_argument("--nu-bf16", action="store_true", help="Adam's second moment stored in bf16")
     p.add_argument("--bf16-grads", action="store_true")
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
+    p.add_argument(
+        "--ce-chunk", type=int, default=None, help="positions per CE logits chunk (pi05.vla.CE_CHUNK)"
+    )
     p.add_argument("--tag", default="")
 
 
@@ -91,6 +95,10 @@ LORA_RULES = (
 
 
 def model_config(args):
+    if args.ce_chunk:  # fewer positions per chunk: smaller [B, chunk, V] float32 logits in the loss
+        import pi05.vla
+
+        pi05.vla.CE_CHUNK = args.ce_chunk
     cfg = dataclasses.replace(
         zoo.config(args.config), remat=args.remat, dtype="bfloat16", attn_impl=args.attn
     )
@@ -113,6 +121,7 @@ def train_config(args) -> TrainConfig:
             decay_steps=1000,
             ema_decay=None if args.no_ema else 0.99,
             mu_dtype="bfloat16" if args.mu_bf16 else None,
+            nu_dtype="bfloat16" if args.nu_bf16 else None,
         ),
         compute_dtype="bfloat16",
         lora=LORA_RULES if args.lora else (),
@@ -169,7 +178,9 @@ def main():
         "remat": args.remat,
         "ema": not args.no_ema,
         "mu_bf16": args.mu_bf16,
+        "nu_bf16": args.nu_bf16,
         "bf16_grads": args.bf16_grads,
+        "ce_chunk": args.ce_chunk,
         "ceilings": ceil,
         "compile_s": compile_s,
         "step_s_median": step_s,

@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import optax
 
 PyTree = Any
@@ -31,6 +32,9 @@ class OptimConfig:
     clip_norm: float = 1.0
     ema_decay: float | None = 0.99
     mu_dtype: str | None = None  # e.g. "bfloat16": Adam's first moment in half precision (saves 2 B/param)
+    # Adam's second moment stored in this dtype (computed in float32 each step, then rounded): "bfloat16"
+    # saves 2 B/param. With b2 = 0.95 each step moves nu by 5 %, well above bf16's 0.4 % resolution.
+    nu_dtype: str | None = None
 
     def __post_init__(self):
         if self.peak_lr <= 0:
@@ -46,6 +50,12 @@ class OptimConfig:
             raise ValueError(f"OptimConfig.b1/b2: expected in [0, 1), got {self.b1}, {self.b2}")
         if self.clip_norm <= 0:
             raise ValueError(f"OptimConfig.clip_norm: expected > 0, got {self.clip_norm}")
+        for f in ("mu_dtype", "nu_dtype"):
+            v = getattr(self, f)
+            if v not in (None, "float32", "bfloat16", "float16"):
+                raise ValueError(
+                    f"OptimConfig.{f}: expected None, 'float32', 'bfloat16' or 'float16', got {v!r}"
+                )
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"OptimConfig.ema_decay: expected in (0, 1) or None, got {self.ema_decay}")
 
@@ -65,8 +75,39 @@ def decay_mask(params: PyTree, min_ndim: int) -> PyTree:
     return jax.tree.map(lambda x: x.ndim >= min_ndim, params)
 
 
+def _stored_nu(inner: optax.GradientTransformation, dtype: str) -> optax.GradientTransformation:
+    """``scale_by_adam`` whose second moment is kept in ``dtype`` between steps (float32 maths inside)."""
+    dt = jnp.dtype(dtype)
+
+    def cast(state):
+        return state._replace(nu=jax.tree.map(lambda x: x.astype(dt), state.nu))
+
+    def init(params):
+        return cast(inner.init(params))
+
+    def update(updates, state, params=None):
+        up = jax.tree.map(lambda x: x.astype(jnp.float32), state.nu)
+        updates, new = inner.update(updates, state._replace(nu=up), params)
+        return updates, cast(new)
+
+    return optax.GradientTransformation(init, update)
+
+
 def optimizer(config: OptimConfig) -> optax.GradientTransformation:
     """The gradient transformation; ``params`` passed to ``init`` are the trainable arrays only."""
+    if config.nu_dtype is not None:
+        # optax.adamw spelt out (same chain, same state layout inside) with the second moment's dtype.
+        adam = optax.scale_by_adam(b1=config.b1, b2=config.b2, eps=config.eps, mu_dtype=config.mu_dtype)
+        return optax.chain(
+            optax.clip_by_global_norm(config.clip_norm),
+            optax.chain(
+                _stored_nu(adam, config.nu_dtype),
+                optax.add_decayed_weights(
+                    config.weight_decay, mask=lambda p: decay_mask(p, config.decay_min_ndim)
+                ),
+                optax.scale_by_learning_rate(schedule(config)),
+            ),
+        )
     return optax.chain(
         optax.clip_by_global_norm(config.clip_norm),
         optax.adamw(

@@ -142,3 +142,33 @@ def test_trainer_lora_step_computes_no_stacked_base_sized_value():
     assert gating.shape not in shapes
     assert np.isfinite(float(m["loss"]))
     np.testing.assert_array_equal(new.params.base.llm.blocks.streams[0].mlp.gating, gating)
+
+
+def test_bf16_adam_moments_halve_the_optimizer_state_and_follow_float32():
+    from pi05.train import OptimConfig
+    from tests.train.tiny import Loader, Tiny, loss_fn
+
+    def run(**dtypes):
+        opt = OptimConfig(peak_lr=3e-2, warmup_steps=2, decay_steps=60, ema_decay=None, **dtypes)
+        trainer = Trainer(Tiny(jr.key(0)), loss_fn, TrainConfig(optim=opt))
+        state, out = trainer.init(), []
+        for s in range(15):
+            state, m = trainer.step(state, Loader().batch(s))
+            out.append(float(m["loss"]))
+        size = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state.opt_state))
+        return state, np.array(out), size
+
+    ref_state, ref, ref_size = run()
+    state, got, size = run(mu_dtype="bfloat16", nu_dtype="bfloat16")
+    nus = [x for x in jax.tree.leaves(state.opt_state) if x.ndim and x.dtype == jnp.bfloat16]
+    assert len(nus) == 2 * len(jax.tree.leaves(ref_state.params))  # every mu and nu in bf16
+    assert size < 0.55 * ref_size
+    np.testing.assert_allclose(got, ref, rtol=2e-2)
+    assert got[-1] < 0.5 * got[0]
+
+
+def test_moment_dtype_is_checked():
+    from pi05.train import OptimConfig
+
+    with pytest.raises(ValueError, match="OptimConfig.nu_dtype"):
+        OptimConfig(nu_dtype="int8")
