@@ -92,6 +92,7 @@ def main():
     p.add_argument("--tag", default="")
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
     p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
+    p.add_argument("--skip-infer", action="store_true", help="no hierarchical `infer` (saves its compile)")
     args = p.parse_args()
 
     cfg = zoo.config(args.config)
@@ -170,7 +171,7 @@ def main():
             (f"  prefix only b={b}", f"median {tp['median_ms']:.2f} ms  ({prefix_flops / 1e12:.2f} TFLOP)"),
             (f"  floor b={b}", f"{floor_ms:.2f} ms  -> {r['vs_floor']:.2f}x of floor"),
         ]
-        if b == 1:
+        if b == 1 and not args.skip_infer:
             t0 = time.perf_counter()
             inf_c = infer.lower(model, obs, noise).compile()
             ti = common.timeit(inf_c, model, obs, noise, iters=args.iters)

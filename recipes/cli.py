@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
     la.add_argument("--run", required=True, help="a finished `pi05 run` directory")
     la.add_argument("--tasks", nargs="*", default=None, help="default: the preset's eval tasks")
     la.add_argument("--delay", type=int, default=None, help="control steps (default: horizon // 3)")
-    la.add_argument("--execute", type=int, default=None, help="steps per inference (default: horizon // 2)")
+    la.add_argument("--execute", type=int, default=None, help="steps per inference (default: the delay)")
     la.add_argument("--episodes", type=int, default=None, help="default: the preset's eval episodes")
     la.add_argument("--beta", type=float, default=5.0, help="RTC guidance clip")
     t = sub.add_parser("tour", help="a quick model tour (CPU, under a minute)")

@@ -1,6 +1,6 @@
 """Latency-aware evaluation of a trained main-job run: synchronous vs naive async vs real-time chunking.
 
-    pi05 latency --run runs/tiny                     # delay = horizon // 3, execute = horizon // 2
+    pi05 latency --run runs/tiny                     # delay = horizon // 3, execute = delay
     pi05 latency --run runs/tiny --delay 3 --execute 5 --episodes 32 --tasks dishes_in_sink
 
 The π0.5 model trained by `pi05 run` (its post-training checkpoint, stats, prompt layout and preset
@@ -63,7 +63,7 @@ def run(
     p, model, layout, stats = load_run(run_dir)
     h = p.action_horizon
     d = h // 3 if delay is None else delay
-    s = max(h // 2, d) if execute is None else execute
+    s = max(d, 1) if execute is None else execute  # back-to-back inference: the next starts as one ends
     if s + d > h:
         raise ValueError(f"--execute + --delay: expected <= the action horizon {h}, got {s} + {d}")
     n = p.eval_episodes if episodes is None else episodes

@@ -22,7 +22,8 @@ only `rtc` mode passes it. `ModelChunkPolicy`-style adapters for a trained sim p
 `pi05.rtc.sample_actions` when `prev` is given and `pi05.sample_actions` otherwise.
 
 Metrics per run (`DelayedPolicy.metrics()`): stall steps, calls, and the mean |Δa| at the switch
-from the previous chunk to the new one (the chunk-boundary jump, 0 for sync by construction).
+from the previous chunk to the new one (the chunk-boundary jump: inside a call's actions when d < s,
+at the call boundary when d = s; 0 for sync by construction).
 """
 
 from __future__ import annotations
@@ -108,8 +109,12 @@ class DelayedPolicy:
         else:
             assert self.prev is not None
             out = np.concatenate([self.prev[:, s : s + d], new[:, d:s]], axis=1)
-            if 0 < d < s:
+            if 0 < d < s:  # the switch to the new chunk happens inside this call's actions
                 self.jumps.append(float(np.mean(np.abs(out[:, d] - out[:, d - 1]))))
+            elif d == s and self.calls > 2 and self.last is not None:
+                # d = s: this call runs only the previous chunk's actions; the switch is at the call
+                # boundary (the call before ran the chunk before that; the second call follows a hold)
+                self.jumps.append(float(np.mean(np.abs(out[:, 0] - self.last))))
         self.prev, self.last = new, out[:, -1]
         return out
 

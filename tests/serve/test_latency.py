@@ -53,6 +53,17 @@ def test_async_keeps_executing_the_old_chunk_during_the_delay(mode):
         assert inner.seen[1] is None
 
 
+def test_delay_equal_to_execute_switches_at_the_call_boundary():
+    p = DelayedPolicy(Counter(), LatencyConfig(mode="naive", delay=3, execute=3))
+    outs = [p(OBS, None)[0, :, 1] for _ in range(4)]
+    np.testing.assert_array_equal(outs[0], [-1, -1, -1])  # first call: hold
+    np.testing.assert_array_equal(outs[1], [3, 4, 5])  # chunk 0 [s, s+d)
+    np.testing.assert_array_equal(outs[2], [103, 104, 105])  # chunk 1 [s, s+d)
+    np.testing.assert_array_equal(outs[3], [203, 204, 205])
+    assert p.metrics()["boundary_jump"] == 103 - 5  # both switches (2 -> 3) measure 98
+    assert p.metrics()["stall_steps"] == 3 and p.metrics()["stall_fraction"] == 3 / 12
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="delay <= execute"):
         LatencyConfig(mode="rtc", delay=5, execute=4)
