@@ -65,7 +65,9 @@ class LayerNorm(eqx.Module):
         mean = jnp.mean(xf, axis=-1, keepdims=True)
         var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
         y = (xf - mean) * jax.lax.rsqrt(var + self.eps)
-        return (y * expand_to(self.scale, y.ndim) + expand_to(self.bias, y.ndim)).astype(x.dtype)
+        # Statistics and the affine in float32 whatever the parameter dtype (bf16 inference casts them).
+        scale, bias = self.scale.astype(jnp.float32), self.bias.astype(jnp.float32)
+        return (y * expand_to(scale, y.ndim) + expand_to(bias, y.ndim)).astype(x.dtype)
 
 
 class GeGLU(eqx.Module):

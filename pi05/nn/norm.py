@@ -36,7 +36,9 @@ class RMSNorm(eqx.Module):
     ) -> tuple[Float[Array, "*b t d"], None]:
         if cond is not None:
             raise ValueError("RMSNorm takes no conditioning; use AdaRMSNorm for an adaptive stream")
-        return (rms_normalize(x) * expand_to(1.0 + self.scale, x.ndim)).astype(x.dtype), None
+        return (rms_normalize(x) * expand_to(1.0 + self.scale.astype(jnp.float32), x.ndim)).astype(
+            x.dtype
+        ), None
 
 
 class Modulation(eqx.Module):

@@ -103,10 +103,7 @@ def test_lazy_lora_matches_the_merged_model_loss_and_factor_gradients():
 def _temp_bytes(merge, wrapped, data):
     ab = jax.eval_shape(lambda: (wrapped.a, wrapped.b))
     step = jax.jit(jax.grad(factor_loss(merge, wrapped, data)))
-    # Standard promotion as in the benchmarks: the norms mix float32 statistics with bf16 scales,
-    # which the tests' strict mode rejects.
-    with jax.numpy_dtype_promotion("standard"):
-        return step.lower(ab).compile().memory_analysis().temp_size_in_bytes
+    return step.lower(ab).compile().memory_analysis().temp_size_in_bytes
 
 
 @pytest.mark.slow
@@ -135,9 +132,8 @@ def test_trainer_lora_step_computes_no_stacked_base_sized_value():
     state = trainer.init()
     data = batch(cfg)
     gating = np.asarray(state.params.base.llm.blocks.streams[0].mlp.gating)  # before donation
-    with jax.numpy_dtype_promotion("standard"):  # bf16 norm scales (see _temp_bytes)
-        jaxpr = jax.make_jaxpr(trainer._step_fn)(state, data)
-        new, m = trainer.step(state, data)
+    jaxpr = jax.make_jaxpr(trainer._step_fn)(state, data)
+    new, m = trainer.step(state, data)
     shapes = [v.aval.shape for e in jaxpr.jaxpr.eqns for v in e.outvars if hasattr(v.aval, "shape")]
     assert gating.shape not in shapes
     assert np.isfinite(float(m["loss"]))
@@ -170,5 +166,5 @@ def test_bf16_adam_moments_halve_the_optimizer_state_and_follow_float32():
 def test_moment_dtype_is_checked():
     from pi05.train import OptimConfig
 
-    with pytest.raises(ValueError, match="OptimConfig.nu_dtype"):
+    with pytest.raises(ValueError, match=r"OptimConfig\.nu_dtype"):
         OptimConfig(nu_dtype="int8")
