@@ -102,7 +102,8 @@ class VLAPolicy:
         self.rel = experiment_data.relative_dims(
             task.action_dim, bool(task.robot.holonomic_base), getattr(task, "control", "joint")
         )
-        self.subtasks: list[list[str]] = []
+        self.subtasks: list[list[str]] = []  # per call: the decoded subtask of every episode
+        self.prompts: list[list[str]] = []  # per call: every episode's prompt
 
     def observation(self, images: dict, state: np.ndarray, prompts: list[str]):
         from pi05 import Observation
@@ -147,6 +148,7 @@ class VLAPolicy:
         from pi05.data.transforms import quantile_unnormalize
 
         state = np.asarray(obs["state"], np.float32)
+        self.prompts.append(list(obs["prompt"]))
         o = self.observation({k: np.asarray(v) for k, v in obs["images"].items()}, state, list(obs["prompt"]))
         p = self.preset
         if prev is not None:
@@ -179,6 +181,19 @@ class VLAPolicy:
             raise FloatingPointError(f"{self.task.config.name}: the model produced non-finite actions")
         chunk = experiment_data.to_absolute(quantile_unnormalize(a, self.a01, self.a99), state, self.rel)
         return chunk[:, : self.chunk]
+
+
+def subtask_names_prompt_item(policy: VLAPolicy) -> float | None:
+    """Share of episodes whose first decoded subtask ("pick up the red cup") names an item that their
+    prompt names ("put the red cup in the sink"): how often the high level follows the prompt, apart
+    from the low level. None without hierarchical calls."""
+    if not policy.subtasks:
+        return None
+    hits = [
+        sub.startswith("pick up the ") and sub[len("pick up the ") :].strip() in prompt
+        for sub, prompt in zip(policy.subtasks[0], policy.prompts[0], strict=True)
+    ]
+    return float(np.mean(hits))
 
 
 def summarise(rubric: dict) -> dict[str, Any]:
@@ -214,7 +229,11 @@ def evaluate_task(preset, task, policy, *, seed: int, video_episodes: int = 0) -
         video_episodes=video_episodes,
     )
     result = evaluate.run(cfg, policy, task=task)
-    return summarise(result["rubric"]), result
+    summary = summarise(result["rubric"])
+    hl = subtask_names_prompt_item(policy) if isinstance(policy, VLAPolicy) else None
+    if hl is not None:
+        summary["subtask_names_prompt_item"] = hl
+    return summary, result
 
 
 # -- report -------------------------------------------------------------------------------------------
@@ -329,6 +348,12 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
                     f"{'beats random beyond the CIs' if ok else 'does NOT beat random beyond the CIs'}"
                 )
         lf = main.get("language_following")
+        if lf is not None and lf.get("subtask_names_prompt_item") is not None:
+            lines.append(
+                f"- language following, high level alone: the first decoded subtask names the prompt's "
+                f"item in {lf['subtask_names_prompt_item']:.2f} of the episodes (the low level's first "
+                f"pick: {lf['follow']:.2f})"
+            )
         if lf is not None:
             ok = lf["follow_ci95"][0] > CHANCE_FOLLOW
             checks["language_following_above_chance"] = ok

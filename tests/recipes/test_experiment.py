@@ -130,6 +130,18 @@ def test_policy_model_chunk_inverts_the_output_path(short_run):
         )
 
 
+def test_subtask_names_prompt_item():
+    from types import SimpleNamespace
+
+    pol = SimpleNamespace(
+        subtasks=[["pick up the red cup", "pick up the blue plate", "open the drawer"], ["later call"] * 3],
+        prompts=[["put the red cup in the sink", "put the red plate in the sink", "put the blue plate in x"]]
+        * 2,
+    )
+    assert experiment_eval.subtask_names_prompt_item(pol) == 1 / 3  # type: ignore[arg-type]
+    assert experiment_eval.subtask_names_prompt_item(SimpleNamespace(subtasks=[], prompts=[])) is None  # type: ignore[arg-type]
+
+
 def test_chunk_relative_round_trip():
     rng = np.random.default_rng(0)
     rel = experiment_data.relative_dims(12, holonomic=True)
