@@ -92,17 +92,39 @@ def run(
                     f"{row['stall_steps']}/episode, jump {row['boundary_jump']:.4f}",
                     flush=True,
                 )
+    paired = paired_differences(rows)
     out = run_dir / "latency"
     out.mkdir(parents=True, exist_ok=True)
     info = {"delay": d, "execute": s, "horizon": h, "beta": beta, "episodes": n,
             "device": experiment_eval.device_string()}  # fmt: skip
-    (out / "latency.json").write_text(json.dumps({"info": info, "rows": rows}, indent=1, default=float))
-    (out / "latency.md").write_text(table(rows, info))
+    (out / "latency.json").write_text(
+        json.dumps({"info": info, "rows": rows, "paired": paired}, indent=1, default=float)
+    )
+    (out / "latency.md").write_text(table(rows, info, paired))
     figure(rows, out / "latency.png")
-    return {"info": info, "rows": rows, "dir": str(out)}
+    return {"info": info, "rows": rows, "paired": paired, "dir": str(out)}
 
 
-def table(rows: list[dict], info: dict) -> str:
+def paired_differences(rows: list[dict], base: str = "sync", others=("naive", "rtc")) -> list[dict]:
+    """Per task, mode − `base` progress on the same scenes: mean and 95 % CI of the paired differences
+    (a tighter test of "at least as high" than two overlapping CIs)."""
+    out = []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        by = {r["label"]: np.asarray(r["progress_per_episode"]) for r in rows if r["task"] == task}
+        if base not in by:
+            continue
+        for m in others:
+            if m not in by:
+                continue
+            d = by[m] - by[base]
+            half = float(1.96 * d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+            out.append({"task": task, "mode": m, "base": base, "mean": float(d.mean()), "ci95": half,
+                        "better": int((d > 0).sum()), "worse": int((d < 0).sum()),
+                        "n": int(d.size)})  # fmt: skip
+    return out
+
+
+def table(rows: list[dict], info: dict, paired: list[dict] = ()) -> str:  # type: ignore[assignment]
     lines = [
         f"# Latency: delay {info['delay']} of a {info['horizon']}-step chunk, {info['execute']} executed per "
         f"inference, β = {info['beta']:g}, {info['episodes']} episodes per task ({info['device']})",
@@ -116,6 +138,13 @@ def table(rows: list[dict], info: dict) -> str:
             f"{r['success']:.2f} | {r['stall_steps']} ({100 * r['stall_fraction']:.0f} %) | "
             f"{r['boundary_jump']:.4f} |"
         )
+    if paired:
+        lines += ["", "Paired on the same scenes (mode − sync progress, 95 % CI; scenes better / worse):", ""]
+        lines += [
+            f"- {d['task']} {d['mode']}: {d['mean']:+.3f} ± {d['ci95']:.3f} "
+            f"({d['better']} / {d['worse']} of {d['n']})"
+            for d in paired
+        ]
     return "\n".join(lines) + "\n"
 
 

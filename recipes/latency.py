@@ -163,6 +163,8 @@ def compare(
             horizon=horizon, video_episodes=0, split=split, **extra,
         )  # fmt: skip
         result = evaluate.run(cfg, pol, tokenize=tokenize, task=t)
+        r = result["rubric"]
+        per_episode = (np.asarray(r["points"]) / np.asarray(r["max_points"])).tolist()
         rows.append({"mode": mode, "delay": delay, "execute": execute, **evaluate.summarise(result),
-                     **pol.metrics()})  # fmt: skip
+                     **pol.metrics(), "progress_per_episode": per_episode})  # fmt: skip
     return rows

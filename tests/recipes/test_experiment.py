@@ -98,6 +98,11 @@ def test_latency_modes_on_the_trained_run(short_run):
     assert rows["sync"]["stall_steps"] == 2 * rows["sync"]["calls"]
     assert rows["naive"]["stall_steps"] == rows["rtc"]["stall_steps"] == 2
     assert all(0.0 <= r["progress"] <= 1.0 and r["n"] == 2 for r in rows.values())
+    paired = {d["mode"]: d for d in res["paired"] if d["task"] == "dishes_in_sink"}
+    sync = np.asarray(rows["sync"]["progress_per_episode"])
+    rtc = np.asarray(rows["rtc"]["progress_per_episode"])
+    assert paired["rtc"]["mean"] == pytest.approx(float(np.mean(rtc - sync)))
+    assert paired["rtc"]["better"] + paired["rtc"]["worse"] <= 2
     for name in ("latency.json", "latency.md", "latency.png"):
         assert (out / "latency" / name).exists()
     with pytest.raises(ValueError, match="--execute"):
