@@ -211,6 +211,22 @@ def summarise(rubric: dict) -> dict[str, Any]:
         "success_ci95": wilson(int(succ.sum()), n),
         "follow": float(follow.mean()),
         "follow_ci95": wilson(int(follow.sum()), n),
+        **_follow_given_pick(rubric, follow),
+    }
+
+
+def _follow_given_pick(rubric: dict, follow: np.ndarray) -> dict[str, Any]:
+    """The follow rate among episodes whose robot picked anything: the quantity a random *pick* gets
+    right 1 in 5 times (the unconditional rate also counts episodes with no pick as not following)."""
+    if "picked" not in rubric:
+        return {}
+    picked = np.asarray(rubric["picked"], bool)
+    k, m = int((follow & picked).sum()), int(picked.sum())
+    return {
+        "picked": float(picked.mean()),
+        "follow_given_pick": k / m if m else float("nan"),
+        "follow_given_pick_counts": [k, m],
+        "follow_given_pick_ci95": wilson(k, m) if m else (0.0, 1.0),
     }
 
 
@@ -353,6 +369,14 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
                 f"- language following, high level alone: the first decoded subtask names the prompt's "
                 f"item in {lf['subtask_names_prompt_item']:.2f} of the episodes (the low level's first "
                 f"pick: {lf['follow']:.2f})"
+            )
+        if lf is not None and "follow_given_pick_counts" in lf:
+            k, m = lf["follow_given_pick_counts"]
+            lo, hi = lf["follow_given_pick_ci95"]
+            lines.append(
+                f"- language following among the {m} episodes with a pick: {k} / {m} first picks are the "
+                f"named item (95 % CI [{lo:.2f}, {hi:.2f}]; a random pick: {CHANCE_FOLLOW:.2f}); "
+                f"{lf['picked']:.2f} of the episodes picked anything"
             )
         if lf is not None:
             ok = lf["follow_ci95"][0] > CHANCE_FOLLOW

@@ -427,6 +427,7 @@ class Task:
             "max_points": jnp.asarray(self.max_points, jnp.float32),
             "success": success,
             "follow": follow,
+            "picked": state.first_picked >= 0,  # any item picked up (the first pick decides "follow")
         }
 
     # ----- text -------------------------------------------------------------------------------

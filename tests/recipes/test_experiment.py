@@ -207,6 +207,15 @@ def test_summary_and_beats():
     assert not experiment_eval.beats(one_lucky, zero)  # 0.25 ± 0.49 overlaps 0
     high = experiment_eval.summarise({**r, "points": np.full(4, 3.0)})
     assert experiment_eval.beats(high, zero) and not experiment_eval.beats(zero, high)
+    assert "follow_given_pick" not in s  # rubrics without "picked"
+    # Language following among the episodes that picked anything: 1 of the 2 picks is the named item.
+    lf = {**r, "follow": np.array([1, 0, 0, 0], bool), "picked": np.array([1, 1, 0, 0], bool)}
+    g = experiment_eval.summarise(lf)
+    assert g["follow"] == 0.25 and g["picked"] == 0.5
+    assert g["follow_given_pick"] == 0.5 and g["follow_given_pick_counts"] == [1, 2]
+    assert g["follow_given_pick_ci95"] == experiment_eval.wilson(1, 2)
+    none = experiment_eval.summarise({**lf, "picked": np.zeros(4, bool), "follow": np.zeros(4, bool)})
+    assert np.isnan(none["follow_given_pick"]) and none["follow_given_pick_ci95"] == (0.0, 1.0)
 
 
 def test_preset_overrides_demos_and_weights():
