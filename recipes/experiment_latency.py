@@ -67,6 +67,9 @@ def run(
     if s + d > h:
         raise ValueError(f"--execute + --delay: expected <= the action horizon {h}, got {s} + {d}")
     n = p.eval_episodes if episodes is None else episodes
+    unknown = sorted(set(tasks or ()) - {t for t, _ in p.tasks})
+    if unknown:
+        raise ValueError(f"--tasks: {unknown} are not tasks of this run ({', '.join(t for t, _ in p.tasks)})")
     t_all = time.perf_counter()
     rows: list[dict[str, Any]] = []
     for name in tasks or p.eval_tasks:

@@ -107,6 +107,8 @@ def test_latency_modes_on_the_trained_run(short_run):
         assert (out / "latency" / name).exists()
     with pytest.raises(ValueError, match="--execute"):
         experiment_latency.run(out, delay=6, execute=6, progress=False)
+    with pytest.raises(ValueError, match="--tasks"):
+        experiment_latency.run(out, tasks=("make_tea",), progress=False)
 
 
 def test_policy_model_chunk_inverts_the_output_path(short_run):
