@@ -55,23 +55,48 @@ def scenes(preset, split: str, n: int, seed: int, target: str = "nearest"):
 class Probe(eqx.Module):
     vision: Siglip
     query: jax.Array
-    colour: jax.Array  # [colours, 64] query embeddings (named target only; zeros add nothing otherwise)
+    colour: jax.Array  # [colours, dim] name embeddings (named target only)
     category: jax.Array
     head: eqx.nn.Linear
+    early: bool = eqx.field(static=True)
 
-    def __init__(self, cfg: SiglipConfig, *, key):
+    def __init__(self, cfg: SiglipConfig, *, key, early: bool = False):
         from embodiments.sim import scene
 
         k1, k2, k3, k4, k5 = jax.random.split(key, 5)
         self.vision = Siglip(cfg, 64, key=k1)
         self.query = jax.random.normal(k3, (64,)) * 0.1
-        self.colour = jax.random.normal(k4, (len(scene.COLOURS), 64)) * 0.1
-        self.category = jax.random.normal(k5, (len(scene.CATEGORIES), 64)) * 0.1
+        dim = cfg.width if early else 64  # early: added to every patch token; else to the query
+        self.colour = jax.random.normal(k4, (len(scene.COLOURS), dim)) * 0.1
+        self.category = jax.random.normal(k5, (len(scene.CATEGORIES), dim)) * 0.1
         self.head = eqx.nn.Linear(64, 2, key=k2)
+        self.early = early
+
+    def features(self, x, name):
+        """Early fusion: the name embedding joins every patch token before the encoder blocks, so
+        self-attention can compare each patch with the name (`Siglip.encode` with one addition)."""
+        v = self.vision
+        t = v.stem(x)
+        b, gh, gw, w = t.shape
+        t = (
+            t.reshape(b, gh * gw, w)
+            + v.pos_embedding
+            + (self.colour[name[:, 0]] + self.category[name[:, 1]])[:, None]
+        )
+        dynamic, static = eqx.partition(v.blocks, eqx.is_array)
+        t, _ = jax.lax.scan(lambda h, prm: (eqx.combine(prm, static)(h), None), t, dynamic)
+        return v.head(v.encoder_norm(t))
 
     def __call__(self, x, name=None):
-        t = self.vision(x)  # [b, patches, 64]
-        q = self.query if name is None else self.query + self.colour[name[:, 0]] + self.category[name[:, 1]]
+        if self.early and name is not None:
+            t, q = self.features(x, name), self.query
+        else:
+            t = self.vision(x)  # [b, patches, 64]
+            q = (
+                self.query
+                if name is None
+                else self.query + self.colour[name[:, 0]] + self.category[name[:, 1]]
+            )
         a = jax.nn.softmax(jnp.einsum("bpd,...d->bp", t, q), -1)
         return jax.vmap(self.head)((a[..., None] * t).sum(1))
 
@@ -86,6 +111,7 @@ def main() -> None:
     ap.add_argument("--depth", type=int, default=1)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--target", default="nearest", choices=["nearest", "named"])
+    ap.add_argument("--early", action="store_true", help="named: fuse the name into the patch tokens")
     args = ap.parse_args()
     named = args.target == "named"
     p = dataclasses.replace(experiment.PRESETS["tiny"], image_size=args.image_size, palette=args.palette)
@@ -98,7 +124,7 @@ def main() -> None:
         width=args.width, depth=args.depth, mlp_dim=4 * args.width, num_heads=max(1, args.width // 32),
         patch_size=args.patch, image_size=args.image_size,
     )  # fmt: skip
-    net = Probe(cfg, key=jax.random.key(0))
+    net = Probe(cfg, key=jax.random.key(0), early=args.early)
     opt = optax.adamw(1e-3, weight_decay=1e-4)
     state = opt.init(eqx.filter(net, eqx.is_array))
 
