@@ -187,10 +187,12 @@ def subtask_names_prompt_item(policy: VLAPolicy) -> float | None:
     """Share of episodes whose first decoded subtask ("pick up the red cup") names an item that their
     prompt names ("put the red cup in the sink"): how often the high level follows the prompt, apart
     from the low level. None without hierarchical calls."""
+    from embodiments.sim.experts import PICK_TEXT
+
     if not policy.subtasks:
         return None
     hits = [
-        sub.startswith("pick up the ") and sub[len("pick up the ") :].strip() in prompt
+        sub.startswith(PICK_TEXT) and sub[len(PICK_TEXT) :].strip() in prompt
         for sub, prompt in zip(policy.subtasks[0], policy.prompts[0], strict=True)
     ]
     return float(np.mean(hits))

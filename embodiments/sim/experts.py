@@ -25,6 +25,7 @@ from embodiments.sim.tasks import State, Task, lenient
 
 PICK, PLACE, OPEN, CLOSE, DRIVE, DONE = range(6)
 DOWN = jnp.array([0.0, 0.0, -1.0])
+PICK_TEXT = "pick up the "  # the pick subtask's words before the item (parsed by the main job's report)
 
 
 def subtask_text(task: Task, kind: int, item: int, layout) -> str:
@@ -32,7 +33,7 @@ def subtask_text(task: Task, kind: int, item: int, layout) -> str:
     desc = task.describe(layout.item_category[item], layout.item_colour[item])
     goal = {"dishes_in_sink": "sink", "language_following": "sink", "items_in_drawer": "drawer"}
     return [
-        f"pick up the {desc}",
+        f"{PICK_TEXT}{desc}",
         f"put the {desc} in the {goal.get(task.config.name, 'basket')}",
         "open the drawer",
         "close the drawer",
