@@ -32,11 +32,11 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from pi05.nn import (
     AdaRMSNorm,
     Embedder,
+    FusedGeGLU,
     GeGLU,
     KVCache,
     Modulation,
     RMSNorm,
-    SplitGeGLU,
     apply_rope,
     attend,
     dense_init,
@@ -94,7 +94,7 @@ class StreamBlock(eqx.Module):
     kv: Float[Array, "2 k d h"]
     o: Float[Array, "n h d"]
     ffw_norm: RMSNorm | AdaRMSNorm
-    mlp: GeGLU | SplitGeGLU  # SplitGeGLU only in an unstacked (inference) model
+    mlp: GeGLU
 
     def __init__(self, cfg: GemmaConfig, cond_dim: int | None, *, key: PRNGKeyArray):
         kq, kkv, ko, kmlp, kn1, kn2 = jr.split(key, 6)
@@ -105,6 +105,91 @@ class StreamBlock(eqx.Module):
         self.o = dense_init(ko, (n, h, d), n * h)
         self.ffw_norm = _norm(d, cond_dim, kn2)
         self.mlp = GeGLU(d, cfg.mlp_dim, key=kmlp)
+
+    def project(self, h: Float[Array, "b t d"]) -> tuple[Array, Array, Array]:
+        """Queries `[b, t, n, h]`, keys and values `[b, t, k, h]` (before RoPE)."""
+        q = jnp.einsum("btd,ndh->btnh", h, self.q.astype(h.dtype))
+        kv = jnp.einsum("bsd,jkdh->jbskh", h, self.kv.astype(h.dtype))
+        return q, kv[0], kv[1]
+
+    def output(self, a: Float[Array, "b t n h"]) -> Float[Array, "b t d"]:
+        return jnp.einsum("btnh,nhd->btd", a, self.o.astype(a.dtype))
+
+    def fused(self) -> FusedStreamBlock:
+        """These weights in the inference layout (`pi05.unstack_layers`); `unfused` inverts it."""
+        n, d, h = self.q.shape
+        k = self.kv.shape[1]
+        q = jnp.transpose(self.q, (1, 0, 2)).reshape(d, n * h)
+        kv = jnp.transpose(self.kv, (2, 0, 1, 3)).reshape(d, 2 * k * h)
+        assert isinstance(self.mlp, GeGLU)
+        return FusedStreamBlock(
+            attn_norm=self.attn_norm,
+            qkv=jnp.concatenate([q, kv], axis=1),
+            o=self.o.reshape(n * h, d),
+            ffw_norm=self.ffw_norm,
+            mlp=FusedGeGLU.from_gating(self.mlp.gating, self.mlp.linear),
+            num_heads=n,
+            num_kv_heads=k,
+        )
+
+
+class FusedStreamBlock(eqx.Module):
+    """A `StreamBlock` in the inference layout (`pi05.unstack_layers`): the same weights, fewer GEMMs.
+
+    Q, K and V are one `(d, (n + 2k)·h)` matrix and the MLP's gate and up one `(d, 2f)` matrix, each read
+    by a single GEMM with no transpose: at a flow step's 50 rows per layer every GEMM is a weight read too
+    small to fill the GPU, so three (or two) of them become one. O is `(n·h, d)`, a plain 2-D GEMM.
+    """
+
+    attn_norm: RMSNorm | AdaRMSNorm
+    qkv: Float[Array, "d e"]
+    o: Float[Array, "nh d"]
+    ffw_norm: RMSNorm | AdaRMSNorm
+    mlp: FusedGeGLU
+    num_heads: int = eqx.field(static=True)
+    num_kv_heads: int = eqx.field(static=True)
+
+    @property
+    def head_dim(self) -> int:
+        return self.qkv.shape[1] // (self.num_heads + 2 * self.num_kv_heads)
+
+    def project(self, h: Float[Array, "b t d"]) -> tuple[Array, Array, Array]:
+        b, t, _ = h.shape
+        n, k, hd = self.num_heads, self.num_kv_heads, self.head_dim
+        y = jnp.einsum("btd,de->bte", h, self.qkv.astype(h.dtype))
+        q = y[..., : n * hd].reshape(b, t, n, hd)
+        kk = y[..., n * hd : (n + k) * hd].reshape(b, t, k, hd)
+        v = y[..., (n + k) * hd :].reshape(b, t, k, hd)
+        return q, kk, v
+
+    def output(self, a: Float[Array, "b t n h"]) -> Float[Array, "b t d"]:
+        b, t, n, h = a.shape
+        return jnp.einsum("bte,ed->btd", a.reshape(b, t, n * h), self.o.astype(a.dtype))
+
+    def unfused(self) -> StreamBlock:
+        """Back to the training / checkpoint layout, exactly (the inverse of `StreamBlock.fused`)."""
+        n, k, hd = self.num_heads, self.num_kv_heads, self.head_dim
+        d = self.qkv.shape[0]
+        q = jnp.transpose(self.qkv[:, : n * hd].reshape(d, n, hd), (1, 0, 2))
+        kv = jnp.transpose(self.qkv[:, n * hd :].reshape(d, 2, k, hd), (1, 2, 0, 3))
+        blk = object.__new__(StreamBlock)  # __init__ draws random weights; set the given ones instead
+        for name, value in (
+            ("attn_norm", self.attn_norm),
+            ("q", q),
+            ("kv", kv),
+            ("o", self.o.reshape(n, hd, d)),
+            ("ffw_norm", self.ffw_norm),
+            ("mlp", _geglu(self.mlp.gating(), self.mlp.linear)),
+        ):
+            object.__setattr__(blk, name, value)
+        return blk
+
+
+def _geglu(gating, linear) -> GeGLU:
+    g = object.__new__(GeGLU)  # GeGLU.__init__ draws random weights; set the given ones instead
+    object.__setattr__(g, "gating", gating)
+    object.__setattr__(g, "linear", linear)
+    return g
 
 
 class StreamModulation(eqx.Module):
@@ -128,7 +213,7 @@ def _residual(x: Array, y: Array, gate: Array | None) -> Array:
 class MixtureBlock(eqx.Module):
     """One layer of every stream, meeting in joint attention."""
 
-    streams: tuple[StreamBlock, ...]
+    streams: tuple[StreamBlock | FusedStreamBlock, ...]  # fused only in an unstacked model
     attn_impl: AttentionImpl = eqx.field(static=True, default="xla")
 
     def __call__(
@@ -149,10 +234,10 @@ class MixtureBlock(eqx.Module):
             s, x = self.streams[i], xs[i]
             assert x is not None
             h, gates[i] = s.attn_norm(x, attn_conds[i])
-            qs.append(jnp.einsum("btd,ndh->btnh", h, s.q.astype(h.dtype)))
-            kv = jnp.einsum("bsd,jkdh->jbskh", h, s.kv.astype(h.dtype))
-            ks.append(kv[0])
-            vs.append(kv[1])
+            q_i, k_i, v_i = s.project(h)
+            qs.append(q_i)
+            ks.append(k_i)
+            vs.append(v_i)
         q = jnp.concatenate(qs, axis=1)
         k = apply_rope(jnp.concatenate(ks, axis=1), positions)
         v = jnp.concatenate(vs, axis=1)
@@ -177,7 +262,7 @@ class MixtureBlock(eqx.Module):
             assert x is not None
             a = attn[:, offset : offset + x.shape[1]]
             offset += x.shape[1]
-            x = _residual(x, jnp.einsum("btnh,nhd->btd", a, s.o.astype(a.dtype)), gates[i])
+            x = _residual(x, s.output(a), gates[i])
             h, gate = s.ffw_norm(x, ffw_conds[i])
             out[i] = _residual(x, s.mlp(h), gate)
         return out, new_kv
@@ -247,7 +332,7 @@ class Mixture(eqx.Module):
     def depth(self) -> int:
         if isinstance(self.blocks, tuple):
             return len(self.blocks)
-        return self.blocks.streams[0].q.shape[0]
+        return self.blocks.streams[0].o.shape[0]
 
     @property
     def stacked(self) -> bool:

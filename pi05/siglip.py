@@ -96,16 +96,72 @@ class MultiHeadAttention(eqx.Module):
             proj(self.key, self.key_bias),
             proj(self.value, self.value_bias),
         )
-        q = q * jnp.asarray(q.shape[-1] ** -0.5, dt)
-        logits = jnp.einsum("bqnh,bknh->bnqk", q, k, preferred_element_type=jnp.float32)
-        probs = jax.nn.softmax(logits, axis=-1).astype(dt)
-        a = jnp.einsum("bnqk,bknh->bqnh", probs, v)
-        return jnp.einsum("bqnh,nhw->bqw", a, self.out.astype(dt)) + expand_to(self.out_bias.astype(dt), 3)
+        return _attend(q, k, v, self.out, self.out_bias)
+
+    def fused(self) -> FusedAttention:
+        """The inference layout of these weights (`pi05.unstack_layers`); `FusedAttention.unfused` inverts."""
+        w, n, h = self.query.shape
+        return FusedAttention(
+            qkv=jnp.concatenate([x.reshape(w, n * h) for x in (self.query, self.key, self.value)], axis=1),
+            qkv_bias=jnp.concatenate(
+                [b.reshape(n * h) for b in (self.query_bias, self.key_bias, self.value_bias)]
+            ),
+            out=self.out.reshape(n * h, w),
+            out_bias=self.out_bias,
+            num_heads=n,
+        )
+
+
+class FusedAttention(eqx.Module):
+    """`MultiHeadAttention` with Q, K, V as one `(w, 3·n·h)` matrix: one GEMM instead of three."""
+
+    qkv: Float[Array, "w e"]
+    qkv_bias: Float[Array, " e"]
+    out: Float[Array, "nh w"]
+    out_bias: Float[Array, " w"]
+    num_heads: int = eqx.field(static=True)
+
+    def __call__(self, x: Float[Array, "b p w"]) -> Float[Array, "b p w"]:
+        dt = x.dtype
+        b, p, w = x.shape
+        n = self.num_heads
+        y = jnp.einsum("bpw,we->bpe", x, self.qkv.astype(dt)) + expand_to(self.qkv_bias.astype(dt), 3)
+        q, k, v = (y[..., i * w : (i + 1) * w].reshape(b, p, n, w // n) for i in range(3))
+        return _attend(q, k, v, self.out.reshape(n, w // n, w), self.out_bias)
+
+    def unfused(self) -> MultiHeadAttention:
+        w = self.out.shape[1]
+        n = self.num_heads
+        parts = [self.qkv[:, i * w : (i + 1) * w].reshape(w, n, w // n) for i in range(3)]
+        biases = [self.qkv_bias[i * w : (i + 1) * w].reshape(n, w // n) for i in range(3)]
+        mha = object.__new__(MultiHeadAttention)  # __init__ draws random weights; set the given ones
+        for name, value in (
+            ("query", parts[0]),
+            ("query_bias", biases[0]),
+            ("key", parts[1]),
+            ("key_bias", biases[1]),
+            ("value", parts[2]),
+            ("value_bias", biases[2]),
+            ("out", self.out.reshape(n, w // n, w)),
+            ("out_bias", self.out_bias),
+        ):
+            object.__setattr__(mha, name, value)
+        return mha
+
+
+def _attend(q, k, v, out, out_bias) -> Array:
+    """Scaled softmax attention of `[b, p, n, h]` queries, keys, values, then the output projection."""
+    dt = q.dtype
+    q = q * jnp.asarray(q.shape[-1] ** -0.5, dt)
+    logits = jnp.einsum("bqnh,bknh->bnqk", q, k, preferred_element_type=jnp.float32)
+    probs = jax.nn.softmax(logits, axis=-1).astype(dt)
+    a = jnp.einsum("bnqk,bknh->bqnh", probs, v)
+    return jnp.einsum("bqnh,nhw->bqw", a, out.astype(dt)) + expand_to(out_bias.astype(dt), 3)
 
 
 class EncoderBlock(eqx.Module):
     norm1: LayerNorm
-    attn: MultiHeadAttention
+    attn: MultiHeadAttention | FusedAttention  # fused only in an unstacked (inference) model
     norm2: LayerNorm
     mlp_in: Linear
     mlp_out: Linear

@@ -9,7 +9,10 @@ want, but every use of layer l at inference is a slice `w[l]` of a parameter. Wh
 library GEMM, XLA copies the slice out on every call: on an H100 the unrolled full-size π0.5 spent
 2.4 ms of a 13.5 ms prefill and ~2.3 ms per decoded token in `memcpy128` kernels, the size of the
 backbone's MLP weights (see README, section benchmarks). The GeGLU's `gating[0]` / `gating[1]` are
-slices too, so each MLP becomes a `SplitGeGLU` with separate gate and up arrays.
+slices too. The per-layer weights also take a GEMM-friendly form: each mixture stream's Q, K and V
+become one `(d, (n + 2k)·h)` matrix and its gate and up one `(d, 2f)` matrix (`FusedStreamBlock`,
+`FusedGeGLU`), and SigLIP's Q, K and V one `(w, 3w)` matrix (`FusedAttention`): one GEMM where there
+were three, which matters most in the flow steps, whose 50-row GEMMs cannot fill the GPU alone.
 
 The unstacked model is the same pytree type (`VLA`) with `vision.blocks` and `llm.blocks` tuples of
 per-layer blocks; `Siglip.encode` and `Mixture.__call__` run a tuple with a Python loop (always
@@ -24,7 +27,8 @@ import jax
 import jax.numpy as jnp
 from jax import core as jax_core
 
-from pi05.nn import GeGLU, SplitGeGLU
+from pi05.gemma import FusedStreamBlock, StreamBlock
+from pi05.siglip import FusedAttention, MultiHeadAttention
 
 
 def _check_concrete(tree, caller: str) -> None:
@@ -48,27 +52,32 @@ def _join[M: eqx.Module](layers: tuple[M, ...]) -> M:
     return eqx.combine(jax.tree.map(lambda *xs: jnp.stack(xs), *dynamic), static)
 
 
-def _split_mlps(block):
-    """Every stream's GeGLU of one layer → SplitGeGLU (gate and up in their own buffers)."""
-    mlps = [s.mlp for s in block.streams]
-    split = [
-        SplitGeGLU(gate=m.gating[0], up=m.gating[1], linear=m.linear) if isinstance(m, GeGLU) else m
-        for m in mlps
-    ]
-    return eqx.tree_at(lambda b: [s.mlp for s in b.streams], block, split)
+def _fuse(block):
+    """Every stream of one mixture layer → `FusedStreamBlock` (Q/K/V one matrix, gate/up one matrix)."""
+    fused = tuple(s.fused() if isinstance(s, StreamBlock) else s for s in block.streams)
+    return eqx.tree_at(lambda b: b.streams, block, fused)
 
 
-def _join_mlps(block):
-    mlps = [s.mlp for s in block.streams]
-    joined = [_geglu(jnp.stack([m.gate, m.up]), m.linear) if isinstance(m, SplitGeGLU) else m for m in mlps]
-    return eqx.tree_at(lambda b: [s.mlp for s in b.streams], block, joined)
+def _unfuse(block):
+    streams = tuple(s.unfused() if isinstance(s, FusedStreamBlock) else s for s in block.streams)
+    return eqx.tree_at(lambda b: b.streams, block, streams)
 
 
-def _geglu(gating, linear) -> GeGLU:
-    g = object.__new__(GeGLU)  # GeGLU.__init__ draws random weights; set the given ones instead
-    object.__setattr__(g, "gating", gating)
-    object.__setattr__(g, "linear", linear)
-    return g
+def _fuse_attn(block):
+    """One SigLIP layer's attention → `FusedAttention` (Q/K/V one matrix)."""
+    return (
+        eqx.tree_at(lambda b: b.attn, block, block.attn.fused())
+        if isinstance(block.attn, MultiHeadAttention)
+        else block
+    )
+
+
+def _unfuse_attn(block):
+    return (
+        eqx.tree_at(lambda b: b.attn, block, block.attn.unfused())
+        if isinstance(block.attn, FusedAttention)
+        else block
+    )
 
 
 def is_unstacked(model) -> bool:
@@ -88,15 +97,20 @@ def unstack_layers[M: eqx.Module](model: M) -> M:
     _check_concrete((vision.blocks, llm.blocks), "unstack_layers")
     vblocks = vision.blocks if isinstance(vision.blocks, tuple) else _split(vision.blocks, vision.depth)
     lblocks = llm.blocks if isinstance(llm.blocks, tuple) else _split(llm.blocks, llm.depth)
-    lblocks = tuple(_split_mlps(b) for b in lblocks)
+    vblocks = tuple(_fuse_attn(b) for b in vblocks)
+    lblocks = tuple(_fuse(b) for b in lblocks)
     return eqx.tree_at(lambda m: (m.vision.blocks, m.llm.blocks), model, (vblocks, lblocks))
 
 
 def stack_layers[M: eqx.Module](model: M) -> M:
     """Inverse of `unstack_layers`: the stacked layout of training and checkpoints. Idempotent."""
     vision, llm = model.vision, model.llm  # type: ignore[attr-defined]
-    vblocks = _join(vision.blocks) if isinstance(vision.blocks, tuple) else vision.blocks
-    lblocks = _join(tuple(_join_mlps(b) for b in llm.blocks)) if isinstance(llm.blocks, tuple) else llm.blocks
+    vblocks = (
+        _join(tuple(_unfuse_attn(b) for b in vision.blocks))
+        if isinstance(vision.blocks, tuple)
+        else vision.blocks
+    )
+    lblocks = _join(tuple(_unfuse(b) for b in llm.blocks)) if isinstance(llm.blocks, tuple) else llm.blocks
     if vblocks is vision.blocks and lblocks is llm.blocks:
         return model
     return eqx.tree_at(lambda m: (m.vision.blocks, m.llm.blocks), model, (vblocks, lblocks))

@@ -88,21 +88,31 @@ class GeGLU(eqx.Module):
         return jnp.einsum("...f,fd->...d", gate * up, self.linear.astype(x.dtype))
 
 
-class SplitGeGLU(eqx.Module):
-    """`GeGLU` with the gate and up projections in separate arrays (`pi05.unstack_layers` makes it).
+class FusedGeGLU(eqx.Module):
+    """`GeGLU` with gate and up as one `(D, 2F)` matrix (`pi05.unstack_layers` makes it): one GEMM.
 
     The same maths; for inference only. `GeGLU.gating[0]` is a slice of one (2, D, F) array, which XLA
-    copies out before a library GEMM (cuBLAS) on every call; two arrays feed their GEMMs in place.
+    copies out before a library GEMM on every call; one contiguous `[gate | up]` matrix feeds a single
+    GEMM in place, which at a flow step's few rows also fills twice as many SMs as two GEMMs of width F.
     """
 
-    gate: Float[Array, "d f"]
-    up: Float[Array, "d f"]
+    gate_up: Float[Array, "d f2"]
     linear: Float[Array, "f d"]
 
+    @classmethod
+    def from_gating(cls, gating: Float[Array, "2 d f"], linear: Float[Array, "f d"]) -> FusedGeGLU:
+        return cls(gate_up=jnp.concatenate([gating[0], gating[1]], axis=1), linear=linear)
+
+    def gating(self) -> Float[Array, "2 d f"]:
+        """Back to `GeGLU.gating`'s (2, D, F)."""
+        f = self.linear.shape[0]
+        return jnp.stack([self.gate_up[:, :f], self.gate_up[:, f:]])
+
     def __call__(self, x: Float[Array, "*b d"]) -> Float[Array, "*b d"]:
-        gate = jax.nn.gelu(jnp.einsum("...d,df->...f", x, self.gate.astype(x.dtype)), approximate=True)
-        up = jnp.einsum("...d,df->...f", x, self.up.astype(x.dtype))
-        return jnp.einsum("...f,fd->...d", gate * up, self.linear.astype(x.dtype))
+        f = self.linear.shape[0]
+        y = jnp.einsum("...d,df->...f", x, self.gate_up.astype(x.dtype))
+        gate = jax.nn.gelu(y[..., :f], approximate=True)
+        return jnp.einsum("...f,fd->...d", gate * y[..., f:], self.linear.astype(x.dtype))
 
 
 class Embedder(eqx.Module):

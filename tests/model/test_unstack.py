@@ -21,7 +21,9 @@ import pytest
 
 import pi05
 from pi05 import hlo_audit
-from pi05.nn import SplitGeGLU
+from pi05.gemma import FusedStreamBlock
+from pi05.nn import FusedGeGLU
+from pi05.siglip import FusedAttention
 from pi05.vla import prefill
 from recipes import zoo
 
@@ -85,7 +87,9 @@ def test_layout():
     assert not pi05.is_unstacked(stacked) and pi05.is_unstacked(unstacked)
     assert isinstance(unstacked.llm.blocks, tuple) and len(unstacked.llm.blocks) == stacked.llm.depth == 4
     assert isinstance(unstacked.vision.blocks, tuple) and unstacked.vision.depth == stacked.vision.depth == 2
-    assert all(isinstance(s.mlp, SplitGeGLU) for b in unstacked.llm.blocks for s in b.streams)
+    streams = [s for b in unstacked.llm.blocks for s in b.streams]
+    assert all(isinstance(s, FusedStreamBlock) and isinstance(s.mlp, FusedGeGLU) for s in streams)
+    assert all(isinstance(b.attn, FusedAttention) for b in unstacked.vision.blocks)
     assert pi05.unstack_layers(unstacked) is unstacked  # idempotent
     # Own buffers: no leaf of the unstacked model is a leaf of the stacked one.
     ids = {id(x) for x in jax.tree.leaves(stacked)}
@@ -120,7 +124,9 @@ def test_same_outputs(name):
         if jnp.issubdtype(x.dtype, jnp.integer):  # decoded tokens, lengths
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         else:
-            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+            # float32 roundoff only: the fused layout's GEMMs sum in another order (a wrong layer or a
+            # misplaced head would differ at O(1)).
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
 
 
 def test_same_loss_and_rolled():
