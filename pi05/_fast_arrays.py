@@ -82,6 +82,26 @@ class KeyTable:
         self.size += k1.size
 
 
+def unique_pairs(k1: np.ndarray, k2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct keys `(k1, k2)`: (index of each one's first occurrence, inverse: which distinct key
+    each input is). Sorts one 64-bit mix of the pair (a 2-column `np.unique` sorts far slower) and
+    checks that equal mixes are equal keys, so a collision costs time, never a wrong answer."""
+    h = (k1 * _M1) ^ ((k2 ^ (k2 >> np.uint64(31))) * _M3)
+    order = np.argsort(h, kind="stable")
+    hs = h[order]
+    head = np.ones(h.size, bool)
+    head[1:] = hs[1:] != hs[:-1]
+    group = np.cumsum(head) - 1
+    rep = order[head]
+    if (k1[order] != k1[rep][group]).any() or (k2[order] != k2[rep][group]).any():
+        both = np.stack([k1, k2], axis=1)
+        _, first, inv = np.unique(both, axis=0, return_index=True, return_inverse=True)
+        return first, inv.reshape(-1)
+    inv = np.empty(h.size, np.int64)
+    inv[order] = group
+    return rep, inv
+
+
 class Grow:
     """An append-only numpy array with amortised O(1) appends."""
 

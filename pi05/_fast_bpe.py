@@ -39,148 +39,61 @@ tokenizer's JSON; if one fails, `reason` says which and every string goes to `to
 
 from __future__ import annotations
 
-import functools
 import json
+import os
 import threading
 
 import numpy as np
 import tokenizers
 
-from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, ranges, text
+from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, ranges, text, unique_pairs
+from pi05._fast_merges import MergeRules, byte_level_tables, byte_symbols, unsupported
+
+__all__ = ["CachedBpe", "byte_level_tables"]
 
 _APOSTROPHE = ord("'")
-_NO_RANK = np.int64(1) << np.int64(62)
 # Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
 _MAX_ENTRIES = 1 << 21
-_MAX_COMPAT_IDS = 4096
 _BLOCK_CODES = 1 << 19
-# Pairs checked per vectorised step of `_compatible` (bounds the spine-pair temporaries).
-_COMPAT_STEP = 1 << 13
+# Bits of a piece key that count its leading zeros (longer leads take the string path).
+_LEAD_BITS = 16
 
 
-@functools.lru_cache(maxsize=1)
-def byte_level_tables() -> tuple[dict[str, int], np.ndarray]:
-    """GPT-2 byte <-> symbol map of the ByteLevel pre-tokenizer: (symbol -> byte, byte -> code point).
-
-    Printable Latin-1 bytes stand for themselves; the other 68 bytes take code points 256, 257, ... in
-    byte order. Checked against `tokenizers`' own alphabet so a library change cannot go unnoticed.
-    """
-    keep = [*range(0x21, 0x7F), *range(0xA1, 0xAD), *range(0xAE, 0x100)]
-    byte_to_cp = np.zeros(256, dtype=np.int64)
-    byte_to_cp[keep] = keep
-    others = [b for b in range(256) if b not in set(keep)]
-    byte_to_cp[others] = 256 + np.arange(len(others))
-    char_to_byte = {chr(int(cp)): b for b, cp in enumerate(byte_to_cp)}
-    if set(char_to_byte) != set(tokenizers.pre_tokenizers.ByteLevel.alphabet()):
-        raise RuntimeError("tokenizers' ByteLevel alphabet differs from the GPT-2 byte map")
-    return char_to_byte, byte_to_cp
-
-
-def _unsupported(cfg: dict) -> str | None:
-    model = cfg.get("model") or {}
-    if model.get("type") != "BPE":
-        return f"model type {model.get('type')!r} is not BPE"
-    for key, want in (
-        ("dropout", None),
-        ("continuing_subword_prefix", None),
-        ("end_of_word_suffix", None),
-        ("ignore_merges", False),
-        ("byte_fallback", False),
-    ):
-        if model.get(key, want) not in (want, ""):
-            return f"model.{key} is {model.get(key)!r}, need {want!r}"
-    if cfg.get("normalizer") is not None:
-        return "the tokenizer has a normalizer"
-    pre = cfg.get("pre_tokenizer") or {}
-    if (pre.get("type"), pre.get("add_prefix_space"), pre.get("use_regex", True)) != (
-        "ByteLevel",
-        False,
-        True,
-    ):
-        return f"pre_tokenizer {pre} is not ByteLevel(add_prefix_space=False, use_regex=True)"
-    if cfg.get("added_tokens"):
-        return "the tokenizer has added tokens"
-    return None
-
-
-def _spines(child: np.ndarray, rank_of: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ragged spines of every token: (offsets [n + 1], tokens, ranks). Token t's spine is t (rank
-    infinite), then child[t] with the rank of the merge that made t, and so on down to a base symbol."""
-    n = child.size
-    owners, toks, ranks = [], [], []
-    alive, cur, rank = np.arange(n), np.arange(n), np.full(n, _NO_RANK)
-    while alive.size:
-        owners.append(alive)
-        toks.append(cur)
-        ranks.append(rank)
-        nxt = child[cur]
-        keep = nxt >= 0
-        alive, rank, cur = alive[keep], rank_of[cur[keep]], nxt[keep]
-    owner = np.concatenate(owners)
-    order = np.argsort(owner, kind="stable")
-    offsets = exclusive_cumsum(np.bincount(owner, minlength=n))
-    return offsets, np.concatenate(toks)[order], np.concatenate(ranks)[order]
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 class CachedBpe:
     """`encode(codes [B, N]) -> B id lists`, equal to `bpe.encode_batch` on the code strings."""
 
-    def __init__(self, bpe: tokenizers.Tokenizer, *, zero: int, max_code: int, threads: int = 1):
+    def __init__(self, bpe: tokenizers.Tokenizer, *, zero: int, max_code: int, threads: int | None = None):
         self.bpe = bpe
         self.zero = int(zero)
         self.max_code = int(max_code)
-        # Joined strings per `tokenizers` call: `tokenizers` runs one per Rayon thread.
-        self.threads = max(1, int(threads))
+        # Inputs per `tokenizers` call: it runs one per Rayon thread (one per core unless
+        # RAYON_NUM_THREADS / TOKENIZERS_PARALLELISM say otherwise); 1 keeps BPE on one thread.
+        self.threads = max(1, int(threads if threads is not None else min(8, _cores())))
         self.min_zero_run = 2
         cfg = json.loads(bpe.to_str())
-        self.reason = _unsupported(cfg)
+        self.reason = unsupported(cfg)
+        self._rules = MergeRules(bpe, cfg["model"] if self.reason is None else {})
+        self.reason = self.reason or self._rules.reason
+        r = self._rules
+        self._tok_nbytes, self._tok_nchars, self._tok_lead = r.tok_nbytes, r.tok_nchars, r.tok_lead
         if self.reason is None:
-            self.reason = self._build_merges(cfg["model"])
+            # The same model without pre-tokenizer (`_encode_words`); the ids are the model's.
+            raw = {**cfg, "pre_tokenizer": None, "post_processor": None, "decoder": None}
+            self._raw = tokenizers.Tokenizer.from_str(json.dumps(raw))
         self._classes: np.ndarray | None = None
         self._pair_cut: np.ndarray | None = None
+        self._class5 = np.zeros(0, np.uint8)
         # The cache's arrays grow while a block is encoded; data loaders encode from several threads,
         # so every read-modify-write of the cache holds this lock.
         self._lock = threading.RLock()
         self.clear()
-
-    def _build_merges(self, model: dict) -> str | None:
-        vocab: dict[str, int] = model["vocab"]
-        n = max(vocab.values()) + 1 if vocab else 0
-        creator_l = np.full(n, -1, np.int64)
-        creator_r = np.full(n, -1, np.int64)
-        rank_of = np.full(n, -1, np.int64)
-        seen: set[tuple[int, int]] = set()
-        for rank, m in enumerate(model["merges"]):
-            a, b = m.split(" ", 1) if isinstance(m, str) else m
-            ia, ib, ic = vocab.get(a), vocab.get(b), vocab.get(a + b)
-            if ia is None or ib is None or ic is None:
-                return f"merge {rank} ({a!r}, {b!r}) refers to tokens outside the vocabulary"
-            if creator_l[ic] >= 0 or (ia, ib) in seen:
-                return f"token {a + b!r} has more than one merge"
-            if rank <= rank_of[ia] or rank <= rank_of[ib]:
-                return f"merge {rank} ({a!r}, {b!r}) ranks before a merge that built its parts"
-            creator_l[ic], creator_r[ic], rank_of[ic] = ia, ib, rank
-            seen.add((ia, ib))
-        self.num_ids = n
-        char_to_byte, _ = byte_level_tables()
-        nbytes = np.zeros(n, np.int64)
-        nchars = np.zeros(n, np.int64)  # UTF-8 lead bytes: the code points a token starts
-        lead_first = np.ones(n, bool)  # the token starts at a code point boundary
-        for tok, i in vocab.items():
-            raw = [char_to_byte.get(c, 0) for c in tok]  # byte-level symbols: one per byte
-            nbytes[i] = len(raw)
-            nchars[i] = sum((x & 0xC0) != 0x80 for x in raw)
-            lead_first[i] = not raw or (raw[0] & 0xC0) != 0x80
-        self._tok_nbytes, self._tok_nchars, self._tok_lead = nbytes, nchars, lead_first
-        ((newline, _),) = self.bpe.pre_tokenizer.pre_tokenize_str("\n")
-        self._newline_id = vocab.get(newline)
-        if n <= _MAX_COMPAT_IDS:
-            made = np.flatnonzero(creator_l >= 0)
-            self._merge_rank = np.full(n * n, -1, np.int16 if n < (1 << 15) else np.int32)
-            self._merge_rank[creator_l[made] * n + creator_r[made]] = rank_of[made]
-            self._rspine = _spines(creator_r, rank_of)
-            self._lspine = _spines(creator_l, rank_of)
-        return None
 
     def clear(self) -> None:
         """Forget every cached piece and spine check (ids are unaffected; only speed is)."""
@@ -193,8 +106,8 @@ class CachedBpe:
         self._tok = Grow(np.int32)  # every entry's ids, back to back
         self._e_off = Grow(np.int64)
         self._e_len = Grow(np.int64)
-        n = getattr(self, "num_ids", 0)
-        self._compat = np.zeros(n * n if n <= _MAX_COMPAT_IDS else 0, np.int8)  # 0 ?, 1 ok, 2 crosses
+        self._tail_entry = np.full(0, -1, np.int64)  # zero run length -> entry
+        self._rules.clear()
 
     @property
     def num_entries(self) -> int:
@@ -219,44 +132,58 @@ class CachedBpe:
             self._classes = cls
         return self._classes
 
-    def _cuts(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """On the flat codes of a block: (piece starts, starts to check, word boundaries, boundaries a
-        window may end at); the last two have one more slot, the block's end."""
-        b, n = v.shape
-        cls = self.classes()
-        if self._pair_cut is None:
-            # Pair (left, right) of classes 0 none / 1 letter / 2 number / 3 other / 4 apostrophe.
-            c5 = cls.copy()
-            if self.max_code >= _APOSTROPHE:
-                c5[_APOSTROPHE] = 4
-            regex = np.array([0, 1, 2, 3, 3])
-            lc, rc = np.divmod(np.arange(25), 5)
-            self._class5, self._pair_cut = c5, (lc != 0) & (rc != 0) & (lc != 4) & (regex[lc] != regex[rc])
-        f = v.reshape(-1)
-        c5 = self._class5[f]
+    def _cuts(self, f: np.ndarray, rs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """On the flat codes of a block of rows starting at `rs[:-1]` (each at least 2 codes): (piece
+        starts, starts to check, word boundaries, boundaries a window may end at); the last two have
+        one more slot, the block's end."""
+        class5, pair_cut = self._class_tables()
+        row0 = rs[:-1]
+        c5 = class5[f]
         word = np.empty(f.size + 1, bool)
         word[0] = word[-1] = True
-        word[1:-1] = self._pair_cut[c5[:-1] * 5 + c5[1:]]  # pyright: ignore[reportOptionalSubscript]
-        word[:-1].reshape(b, n)[:, 0] = True
+        word[1:-1] = pair_cut[c5[:-1] * 5 + c5[1:]]
+        word[row0] = True
         edge = word.copy()
         check = np.zeros(f.size, bool)
-        zc = int(cls[self.zero]) if self.zero <= self.max_code else 0
-        if zc and self.zero != _APOSTROPHE and self._compat.size and n > 2:
+        zc = self._zero_class()
+        if zc and f.size > 2:
             ok = c5 == zc
             split = edge[2:-1]
             split |= ok[2:] & ok[1:-1] & ok[:-2]
-            edge[:-1].reshape(b, n)[:, 1:2] = word[:-1].reshape(b, n)[:, 1:2]  # no split 1 code in
+            edge[row0 + 1] = word[row0 + 1]  # no split 1 code in
             is_zero = f == self.zero
             check[2:] = is_zero[2:] & ~is_zero[1:-1] & ok[1:-1] & ok[:-2]
-            check.reshape(b, n)[:, :2] = False
+            check[row0] = False
+            check[row0 + 1] = False
             run = self.min_zero_run
             if run > 1:  # only before runs of at least `run` zeros (within the row)
                 zsum = exclusive_cumsum(is_zero)
                 long = np.zeros(f.size, bool)
                 long[: f.size - run + 1] = (zsum[run:] - zsum[:-run]) == run
                 check &= long
-                check.reshape(b, n)[:, n - run + 1 :] = False
+                row_len = np.diff(rs)
+                k = np.minimum(run - 1, row_len)
+                check[ranges(rs[1:] - k, k)] = False
         return word[:-1] | check, check, word, edge
+
+    def _class_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """(class of each code: 0 none / 1 letter / 2 number / 3 other / 4 apostrophe, whether the
+        pre-tokenizer starts a new word between classes l and r, at l * 5 + r)."""
+        if self._pair_cut is None:
+            c5 = self.classes().copy()
+            if self.max_code >= _APOSTROPHE:
+                c5[_APOSTROPHE] = 4
+            regex = np.array([0, 1, 2, 3, 3])
+            lc, rc = np.divmod(np.arange(25), 5)
+            self._class5, self._pair_cut = c5, (lc != 0) & (rc != 0) & (lc != 4) & (regex[lc] != regex[rc])
+        assert self._pair_cut is not None
+        return self._class5, self._pair_cut
+
+    def _zero_class(self) -> int:
+        """Regex class of the zero code where cuts inside its runs are allowed, else 0."""
+        if self.zero > self.max_code or self.zero == _APOSTROPHE or not self._rules.has_pair_tables:
+            return 0
+        return int(self.classes()[self.zero])
 
     # ---- encode ---------------------------------------------------------------------------------
 
@@ -268,18 +195,93 @@ class CachedBpe:
         with self._lock:
             if self.num_entries > _MAX_ENTRIES:
                 self._clear()
-            # Blocks of rows keep the temporaries in cache and out of fresh pages.
-            step = max(1, _BLOCK_CODES // n)
-            return [ids for s in range(0, b, step) for ids in self._encode_block(v[s : s + step])]
+            q = self._tail_starts(v)
+            # Blocks of rows of about _BLOCK_CODES codes before the tails keep the temporaries in
+            # cache and out of fresh pages.
+            bounds = np.searchsorted(np.cumsum(q), np.arange(1, q.sum() // _BLOCK_CODES + 1) * _BLOCK_CODES)
+            bounds = np.unique(np.concatenate([[0], bounds + 1, [b]]).clip(0, b))
+            out: list[list[int]] = []
+            for s, e in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
+                out += self._encode_block(v, np.arange(s, e), q[s:e])
+            return out
 
-    def _encode_block(self, v: np.ndarray) -> list[list[int]]:
+    def _tail_starts(self, v: np.ndarray) -> np.ndarray:
+        """Where each row's trailing zero run is split off (n: it is not). Most of a smooth chunk's
+        codes are that run; it is looked up by its length alone, so the per-code passes below only
+        see the codes before it. The split is a zero cut (two codes of the zero's class before it)."""
         b, n = v.shape
+        q = np.full(b, n, np.int64)
+        zc = self._zero_class()
+        if not zc or n < 3:
+            return q
+        nz = np.flatnonzero(v.reshape(-1) != self.zero)
+        if not nz.size:
+            return q
+        row = nz // n
+        last_of_row = np.flatnonzero(np.append(row[1:] != row[:-1], True))
+        rows = row[last_of_row]
+        s = nz[last_of_row] - rows * n + 1  # one past the last nonzero
+        good = (s >= 2) & (s < n)
+        rows, s = rows[good], s[good]
+        c5, _ = self._class_tables()
+        base = rows * n + s
         flat = v.reshape(-1)
-        cut, check, word, edge = self._cuts(v)
+        good = (c5[flat[base - 1]] == zc) & (c5[flat[base - 2]] == zc)
+        q[rows[good]] = s[good]
+        return q
+
+    def _tails(self, m: np.ndarray) -> np.ndarray:
+        """Cache entries of the zero runs of lengths `m` (each >= 1), encoding the unseen ones."""
+        top = int(m.max()) + 1
+        if self._tail_entry.size < top:
+            grown = np.full(max(top, 2 * self._tail_entry.size), -1, np.int64)
+            grown[: self._tail_entry.size] = self._tail_entry
+            self._tail_entry = grown
+        entry = self._tail_entry[m]
+        miss = np.unique(m[entry < 0])
+        if miss.size:
+            zeros = np.full(int(miss.max()), self.zero, np.int32)
+            self._tail_entry[miss] = self._add(zeros, np.zeros(miss.size, np.int64), miss)
+            entry = self._tail_entry[m]
+        return entry
+
+    def _encode_block(self, v: np.ndarray, rows: np.ndarray, q: np.ndarray) -> list[list[int]]:
+        """Rows `rows` of v: codes before q by the piece machinery, the zero run from q by its length.
+        The split at q is a zero cut, checked like any other; rows whose check fails are encoded
+        whole (then the merge that crosses it is found by the repair, as anywhere else)."""
+        n = v.shape[1]
+        flat_v = v.reshape(-1)
+        toks, roff = self._encode_rows(flat_v[ranges(rows * n, q)], exclusive_cumsum(q))
+        pre_at, pre_len = roff[:-1], np.diff(roff)
+        pool = toks
+        tail = np.flatnonzero(q < n)
+        tail_entry = self._tails(n - q[tail]) if tail.size else np.zeros(0, np.int64)
+        first = self._tok.a[self._e_off.a[tail_entry]]
+        ok = self._compatible(toks[roff[tail + 1] - 1], first)
+        redo = tail[~ok]
+        tail, tail_entry = tail[ok], tail_entry[ok]
+        if redo.size:
+            t2, r2 = self._encode_rows(v[rows[redo]].reshape(-1), np.arange(redo.size + 1) * n)
+            pre_at[redo], pre_len[redo] = toks.size + r2[:-1], np.diff(r2)
+            pool = np.concatenate([toks, t2])
+        tail_len = np.zeros(rows.size, np.int64)
+        tail_len[tail] = self._e_len.a[tail_entry]
+        tail_at = np.zeros(rows.size, np.int64)
+        tail_at[tail] = self._e_off.a[tail_entry]
+        off = exclusive_cumsum(pre_len + tail_len)
+        out = np.empty(int(off[-1]), np.int32)
+        out[ranges(off[:-1], pre_len)] = pool[ranges(pre_at, pre_len)]
+        out[ranges(off[:-1] + pre_len, tail_len)] = self._tok.a[ranges(tail_at, tail_len)]
+        ids = out.tolist()
+        return [ids[a:e] for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+
+    def _encode_rows(self, flat: np.ndarray, rs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """BPE of the rows `flat[rs[i] : rs[i + 1]]`: (ids back to back, each row's first id [b + 1])."""
+        cut, check, word, edge = self._cuts(flat, rs)
         nonzero = np.append(np.flatnonzero(flat != self.zero), flat.size)
         starts = np.flatnonzero(cut)
         lens = np.diff(starts, append=flat.size)
-        entry = self._lookup(flat, nonzero, starts, lens, n)
+        entry = self._lookup(flat, nonzero, starts, lens)
         tl = self._e_len.a[entry]
         first = exclusive_cumsum(tl)
         toks = self._tok.a[ranges(self._e_off.a[entry], tl)]
@@ -292,15 +294,14 @@ class CachedBpe:
             bad = idx[~self._compatible(toks[idx - 1], toks[idx])]
             if not bad.size:
                 break
-            toks, need = self._repair(flat, nonzero, n, toks, bad, word, edge)
-        # Row r + 1 starts at the first token that starts a code point at or after (r + 1) * n (a
+            toks, need = self._repair(flat, nonzero, toks, bad, word, edge)
+        # Row r + 1 starts at the first token that starts a code point at or after rs[r + 1] (a
         # token holding only the tail of a code point's UTF-8 counts half a code point earlier).
         at = 2 * exclusive_cumsum(self._tok_nchars[toks])[:-1] - ~self._tok_lead[toks]
-        ends = np.searchsorted(at, np.arange(1, b + 1) * (2 * n)).tolist()
-        out = toks.tolist()
-        return [out[a:e] for a, e in zip([0, *ends[:-1]], ends, strict=True)]
+        ends = np.searchsorted(at, 2 * rs[1:])
+        return toks, np.concatenate([[0], ends])
 
-    def _repair(self, flat, nonzero, n, toks, bad, word, edge) -> tuple[np.ndarray, np.ndarray]:
+    def _repair(self, flat, nonzero, toks, bad, word, edge) -> tuple[np.ndarray, np.ndarray]:
         """Replace the two tokens at each failing boundary by the BPE of their text, grown to the
         nearest boundaries where a window may end; return the new tokens and the boundaries to check."""
         nt = toks.size
@@ -323,7 +324,7 @@ class CachedBpe:
             mark[grow_left - 1] = True
             mark |= grow_right
         s, e = np.flatnonzero(left), np.flatnonzero(right)
-        entry = self._lookup(flat, nonzero, cpos[s], cpos[e] - cpos[s], n)
+        entry = self._lookup(flat, nonzero, cpos[s], cpos[e] - cpos[s])
         sl = self._e_len.a[entry]
         keep = ~mark[:nt]
         new_len = keep.astype(np.int64)
@@ -339,15 +340,15 @@ class CachedBpe:
 
     # ---- the piece cache ------------------------------------------------------------------------
 
-    def _lookup(self, flat, nonzero, starts, lens, n) -> np.ndarray:
+    def _lookup(self, flat, nonzero, starts, lens) -> np.ndarray:
         """Cache entries of the pieces `flat[s : s + l]`, encoding the unseen ones. Exact keys: a
         piece is (leading zero count, rest) with the rest's codes + 1 packed into two uint64."""
         bits = max(1, (self.max_code + 1).bit_length())
-        lead_bits = int(n).bit_length()
-        k1, k2 = 64 // bits, max(0, (64 - lead_bits) // bits)
+        # A fixed layout, whatever the row length: keys of all calls share one table.
+        k1, k2 = 64 // bits, max(0, (64 - _LEAD_BITS) // bits)
         lead = np.minimum(nonzero[np.searchsorted(nonzero, starts)] - starts, lens)
         rest_start, rest_len = starts + lead, lens - lead
-        packable = rest_len <= k1 + k2
+        packable = (rest_len <= k1 + k2) & (lead < (1 << _LEAD_BITS))
         w1 = np.zeros(starts.size, np.uint64)
         w2 = lead.astype(np.uint64) << np.uint64(bits * k2)
         sel = np.flatnonzero(packable & (rest_len > 0))
@@ -367,12 +368,11 @@ class CachedBpe:
             entry[pk] = found
             miss = pk[found < 0]
             if miss.size:
-                both = np.stack([w1[miss], w2[miss]], axis=1)
-                _, first, inv = np.unique(both, axis=0, return_index=True, return_inverse=True)
+                first, inv = unique_pairs(w1[miss], w2[miss])
                 rep = miss[first]
                 new = self._add(flat, starts[rep], lens[rep])
                 self._table.put(w1[rep], w2[rep], new)
-                entry[miss] = new[inv.reshape(-1)]
+                entry[miss] = new[inv]
         strs = np.flatnonzero(~packable)
         if strs.size:
             entry[strs] = self._lookup_strings(flat, starts[strs], lens[strs])
@@ -407,9 +407,16 @@ class CachedBpe:
         size = np.where(codes < 0x80, 1, np.where(codes < 0x800, 2, 3))
         nbytes = np.bincount(piece, weights=size, minlength=m).astype(np.int64)
         spaced = np.bincount(piece[self.classes()[codes] == 0], minlength=m) > 0
+        apostrophe = np.bincount(piece[codes == _APOSTROPHE], minlength=m) > 0
         ids_len = np.zeros(m, np.int64)
         parts: list[tuple[np.ndarray, np.ndarray]] = []  # (string index, ids)
-        joined = np.flatnonzero(~spaced)
+        words = np.flatnonzero(~spaced & ~apostrophe)
+        if words.size:
+            sel = ranges(starts[words], lens[words])
+            ids, wl = self._encode_words(flat[sel], nbytes[words], [strings[i] for i in words.tolist()])
+            parts.append((words, ids))
+            ids_len[words] = wl
+        joined = np.flatnonzero(~spaced & apostrophe)
         if joined.size:
             ids, jl = self._encode_joined([strings[i] for i in joined.tolist()], nbytes[joined])
             parts.append((joined, ids))
@@ -433,6 +440,36 @@ class CachedBpe:
         self._tok.extend(out)
         return new
 
+    def _encode_words(
+        self, codes: np.ndarray, nbytes: np.ndarray, strings: list[str]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Encode pieces that are one pre-tokenizer word each (no space-class character: each piece
+        lies between word cuts; no apostrophe: no contraction) with the tokenizer's own model: their
+        byte-level symbols are made here, vectorised, and handed over pre-tokenized to a copy of the
+        tokenizer without pre-tokenizer, which skips its regex and byte mapping (about half its
+        time), in one list per thread. Ids are split back by their byte lengths; any mismatch sends
+        the pieces through the whole tokenizer one by one."""
+        sym = byte_symbols(codes)
+        t = text(sym)
+        ends = np.cumsum(nbytes)
+        words = [t[a:b] for a, b in zip((ends - nbytes).tolist(), ends.tolist(), strict=True)]
+        groups = np.array_split(np.arange(len(words)), min(len(words), self.threads))
+        lists = [words[g[0] : g[-1] + 1] for g in groups]
+        ids_out, lens_out = [], []
+        for g, enc in zip(groups, self._raw.encode_batch_fast(lists, is_pretokenized=True), strict=True):
+            ids = np.asarray(enc.ids, np.int64)
+            tok_ends = np.cumsum(self._tok_nbytes[ids])
+            piece_ends = np.cumsum(nbytes[g])
+            cut = np.searchsorted(tok_ends, piece_ends)
+            if cut[-1] != ids.size - 1 or (tok_ends[np.minimum(cut, ids.size - 1)] != piece_ends).any():
+                one = self._encode_strings(strings[g[0] : g[-1] + 1])
+                ids = np.fromiter((i for x in one for i in x), np.int64)
+                lens_out.append(np.array([len(x) for x in one], np.int64))
+            else:
+                lens_out.append(np.diff(cut, prepend=-1))
+            ids_out.append(ids)
+        return np.concatenate(ids_out), np.concatenate(lens_out)
+
     def _encode_joined(self, strings: list[str], nbytes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Encode space-free pieces as a few long strings joined by newlines (one call, one string
         per thread, no per-string overhead). A newline is a word of its own that touches neither
@@ -443,8 +480,8 @@ class CachedBpe:
         ids_out, lens_out = [], []
         for g, enc in zip(groups, self._encode_strings(bigs), strict=True):
             ids = np.asarray(enc, np.int64)
-            if self._newline_id is not None:
-                ids = ids[ids != self._newline_id]
+            if self._rules.newline_id is not None:
+                ids = ids[ids != self._rules.newline_id]
             ends = np.cumsum(self._tok_nbytes[ids])
             piece_ends = np.cumsum(nbytes[g])
             cut = np.searchsorted(ends, piece_ends)
@@ -466,29 +503,4 @@ class CachedBpe:
     # ---- may a merge cross the cut between a piece ending in token a and one starting with b? ----
 
     def _compatible(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        if not a.size:
-            return np.ones(0, bool)
-        n = self.num_ids
-        code = a.astype(np.int64) * n + b
-        state = self._compat[code]
-        unknown = np.unique(code[state == 0])
-        for s in range(0, unknown.size, _COMPAT_STEP):
-            c = unknown[s : s + _COMPAT_STEP]
-            self._compat[c] = np.where(self._crosses(c // n, c % n), 2, 1)
-        return self._compat[code] == 1
-
-    def _crosses(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Whether some merge (x, y), x on a's right spine and y on b's left spine, would fire."""
-        r_off, r_tok, r_rank = self._rspine
-        l_off, l_tok, l_rank = self._lspine
-        ra = r_off[a + 1] - r_off[a]
-        pair = np.repeat(np.arange(a.size), ra)  # one row per (pair, x)
-        at = ranges(r_off[a], ra)
-        x, rx = r_tok[at], r_rank[at]
-        lb = (l_off[b + 1] - l_off[b])[pair]
-        row = np.repeat(np.arange(pair.size), lb)  # one row per (pair, x, y)
-        at = ranges(l_off[b[pair]], lb)
-        y, ry = l_tok[at], l_rank[at]
-        m = self._merge_rank[x[row] * self.num_ids + y].astype(np.int64)
-        fires = (m >= 0) & (m < rx[row]) & (m <= ry)
-        return np.bincount(pair[row[fires]], minlength=a.size) > 0
+        return self._rules.compatible(a, b)
