@@ -247,21 +247,29 @@ class CachedBpe:
 
     def _encode_block(self, v: np.ndarray, rows: np.ndarray, q: np.ndarray) -> list[list[int]]:
         """Rows `rows` of v: codes before q by the piece machinery, the zero run from q by its length.
-        The split at q is a zero cut, checked like any other; rows whose check fails are encoded
-        whole (then the merge that crosses it is found by the repair, as anywhere else)."""
+        The split at q is a zero cut, checked like any other; where a merge crosses it, the row's
+        ids so far (both sides' BPE) are settled on the whole row by the repair, as anywhere else."""
         n = v.shape[1]
         flat_v = v.reshape(-1)
         toks, roff = self._encode_rows(flat_v[ranges(rows * n, q)], exclusive_cumsum(q))
-        pre_at, pre_len = roff[:-1], np.diff(roff)
+        pre_at, pre_len = roff[:-1].copy(), np.diff(roff)
         pool = toks
         tail = np.flatnonzero(q < n)
         tail_entry = self._tails(n - q[tail]) if tail.size else np.zeros(0, np.int64)
         first = self._tok.a[self._e_off.a[tail_entry]]
         ok = self._compatible(toks[roff[tail + 1] - 1], first)
-        redo = tail[~ok]
+        redo, redo_entry = tail[~ok], tail_entry[~ok]
         tail, tail_entry = tail[ok], tail_entry[ok]
         if redo.size:
-            t2, r2 = self._encode_rows(v[rows[redo]].reshape(-1), np.arange(redo.size + 1) * n)
+            pl, tl = pre_len[redo], self._e_len.a[redo_entry]
+            o2 = exclusive_cumsum(pl + tl)
+            t2 = np.empty(int(o2[-1]), np.int32)
+            t2[ranges(o2[:-1], pl)] = toks[ranges(pre_at[redo], pl)]
+            t2[ranges(o2[:-1] + pl, tl)] = self._tok.a[ranges(self._e_off.a[redo_entry], tl)]
+            need = np.zeros(t2.size, bool)
+            need[o2[:-1] + pl] = True
+            rs2 = np.arange(redo.size + 1) * n
+            t2, r2 = self._encode_rows(v[rows[redo]].reshape(-1), rs2, (t2, need))
             pre_at[redo], pre_len[redo] = toks.size + r2[:-1], np.diff(r2)
             pool = np.concatenate([toks, t2])
         tail_len = np.zeros(rows.size, np.int64)
@@ -275,18 +283,24 @@ class CachedBpe:
         ids = out.tolist()
         return [ids[a:e] for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
 
-    def _encode_rows(self, flat: np.ndarray, rs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """BPE of the rows `flat[rs[i] : rs[i + 1]]`: (ids back to back, each row's first id [b + 1])."""
+    def _encode_rows(
+        self, flat: np.ndarray, rs: np.ndarray, joined: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """BPE of the rows `flat[rs[i] : rs[i + 1]]`: (ids back to back, each row's first id [b + 1]).
+        `joined`: (ids, boundaries to check) that the caller already has, instead of the pieces'."""
         cut, check, word, edge = self._cuts(flat, rs)
         nonzero = np.append(np.flatnonzero(flat != self.zero), flat.size)
-        starts = np.flatnonzero(cut)
-        lens = np.diff(starts, append=flat.size)
-        entry = self._lookup(flat, nonzero, starts, lens)
-        tl = self._e_len.a[entry]
-        first = exclusive_cumsum(tl)
-        toks = self._tok.a[ranges(self._e_off.a[entry], tl)]
-        need = np.zeros(toks.size, bool)
-        need[first[:-1][check[starts]]] = True
+        if joined is None:
+            starts = np.flatnonzero(cut)
+            lens = np.diff(starts, append=flat.size)
+            entry = self._lookup(flat, nonzero, starts, lens)
+            tl = self._e_len.a[entry]
+            first = exclusive_cumsum(tl)
+            toks = self._tok.a[ranges(self._e_off.a[entry], tl)]
+            need = np.zeros(toks.size, bool)
+            need[first[:-1][check[starts]]] = True
+        else:
+            toks, need = joined
         while True:
             idx = np.flatnonzero(need)
             if not idx.size:
@@ -401,7 +415,6 @@ class CachedBpe:
     def _add(self, flat, starts, lens) -> np.ndarray:
         """Encode new pieces with `tokenizers` and append them to the cache; returns their entries."""
         m = starts.size
-        strings = self._strings(flat, starts, lens)
         codes = flat[ranges(starts, lens)]
         piece = np.repeat(np.arange(m), lens)
         size = np.where(codes < 0x80, 1, np.where(codes < 0x800, 2, 3))
@@ -413,17 +426,17 @@ class CachedBpe:
         words = np.flatnonzero(~spaced & ~apostrophe)
         if words.size:
             sel = ranges(starts[words], lens[words])
-            ids, wl = self._encode_words(flat[sel], nbytes[words], [strings[i] for i in words.tolist()])
+            ids, wl = self._encode_words(flat[sel], nbytes[words], flat, starts[words], lens[words])
             parts.append((words, ids))
             ids_len[words] = wl
         joined = np.flatnonzero(~spaced & apostrophe)
         if joined.size:
-            ids, jl = self._encode_joined([strings[i] for i in joined.tolist()], nbytes[joined])
+            ids, jl = self._encode_joined(self._strings(flat, starts[joined], lens[joined]), nbytes[joined])
             parts.append((joined, ids))
             ids_len[joined] = jl
         alone = np.flatnonzero(spaced)
         if alone.size:
-            lists = self._encode_strings([strings[i] for i in alone.tolist()])
+            lists = self._encode_strings(self._strings(flat, starts[alone], lens[alone]))
             ids_len[alone] = [len(x) for x in lists]
             parts.append((alone, np.fromiter((t for x in lists for t in x), np.int64)))
         if (ids_len == 0).any():
@@ -440,15 +453,14 @@ class CachedBpe:
         self._tok.extend(out)
         return new
 
-    def _encode_words(
-        self, codes: np.ndarray, nbytes: np.ndarray, strings: list[str]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Encode pieces that are one pre-tokenizer word each (no space-class character: each piece
-        lies between word cuts; no apostrophe: no contraction) with the tokenizer's own model: their
-        byte-level symbols are made here, vectorised, and handed over pre-tokenized to a copy of the
-        tokenizer without pre-tokenizer, which skips its regex and byte mapping (about half its
-        time), in one list per thread. Ids are split back by their byte lengths; any mismatch sends
-        the pieces through the whole tokenizer one by one."""
+    def _encode_words(self, codes, nbytes, flat, starts, lens) -> tuple[np.ndarray, np.ndarray]:
+        """Encode pieces that are one pre-tokenizer word each with the tokenizer's own model. A piece
+        without space-class characters or apostrophes is one class run (every class change is a
+        word cut, and so a piece boundary), hence one regex word. Their byte-level symbols are made
+        here, vectorised, and handed over pre-tokenized to a copy of the tokenizer without
+        pre-tokenizer, which skips its regex and byte mapping (a third of its time on FAST pieces),
+        in one list per thread. Ids are split back by their byte lengths; any mismatch sends the
+        pieces through the whole tokenizer one by one."""
         sym = byte_symbols(codes)
         t = text(sym)
         ends = np.cumsum(nbytes)
@@ -462,7 +474,7 @@ class CachedBpe:
             piece_ends = np.cumsum(nbytes[g])
             cut = np.searchsorted(tok_ends, piece_ends)
             if cut[-1] != ids.size - 1 or (tok_ends[np.minimum(cut, ids.size - 1)] != piece_ends).any():
-                one = self._encode_strings(strings[g[0] : g[-1] + 1])
+                one = self._encode_strings(self._strings(flat, starts[g], lens[g]))
                 ids = np.fromiter((i for x in one for i in x), np.int64)
                 lens_out.append(np.array([len(x) for x in one], np.int64))
             else:
