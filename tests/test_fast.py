@@ -314,6 +314,64 @@ def test_cache_is_thread_safe(long_fitted):
     assert got == [plain.encode(x) for x in parts]
 
 
+def test_cache_splits_off_trailing_zero_runs_both_ways(long_fitted, monkeypatch):
+    """Most rows' trailing zero run is looked up by its length; where a merge crosses that split
+    (a long token spans the last nonzero code), the row is settled whole. Both paths must run here
+    and give the tokenizer's ids, cold and warm."""
+    tok = long_fitted
+    cache = tok.bpe_cache
+    assert cache is not None
+    x = smooth_chunks(np.random.default_rng(7), 300, 40, 4)
+    codes = tok.quantize(x[tok.representable_mask(x)]).reshape(-1, 160) - tok.min_token
+    q = cache._tail_starts(codes.astype(np.int32))
+    assert (q < codes.shape[1]).mean() > 0.5
+    settled = []
+    rows = cache._encode_rows
+
+    def spy(flat, rs, joined=None):
+        settled.append(joined is not None)
+        return rows(flat, rs, joined)
+
+    monkeypatch.setattr(cache, "_encode_rows", spy)
+    want = _plain_ids(tok, codes)
+    cache.clear()
+    assert cache.encode(codes) == want
+    assert any(settled), "no row's tail split failed its check: the settle path went untested"
+    assert cache.encode(codes) == want
+
+
+def test_cache_is_shared_across_row_lengths(long_fitted):
+    """One cache serves chunks of any shape: piece keys do not depend on the row length (a layout
+    per length once let a long-lead piece of one shape collide with a long piece of another)."""
+    tok = long_fitted
+    cache = tok.bpe_cache
+    assert cache is not None
+    zero = -tok.min_token
+    near = [c for c in range(zero - 3, zero + 4) if tok.representable[c]]
+    rng = np.random.default_rng(5)
+    cache.clear()
+    for n in (160, 20, 300, 3, 2, 161, 40):
+        rows = _near_zero_rows(int(rng.integers(1 << 30)), 0.7, near, zero, n_rows=6, length=n)
+        rows[0, n // 2 :] = zero  # long trailing runs and long leads
+        rows[1, : n - 1] = zero
+        rows[2, :] = zero
+        assert cache.encode(rows) == _plain_ids(tok, rows), n
+    # The collision once possible: with lead bits from the row length, a 17-code piece of a 20-code
+    # row and a piece of (last code + 1) zeros before its first 16 codes, in a 300-code row, packed
+    # to the same key.
+    cls = cache.classes()
+    same = [c for c in near if c != zero and cls[c] == cls[zero]]
+    assert same, "the fixture's zero has no neighbours of its class"
+    c = rng.choice(same, 17)
+    a = np.array([[*c, zero, zero, zero]])
+    b = np.full((1, 300), zero)
+    b[0, :2] = c[:2]
+    b[0, 2 + c[-1] + 1 : 2 + c[-1] + 17] = c[:16]
+    cache.clear()
+    assert cache.encode(a) == _plain_ids(tok, a)
+    assert cache.encode(b) == _plain_ids(tok, b)
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_cache_matches_tokenizers_on_any_codes(long_fitted, data):
