@@ -7,6 +7,11 @@ across chunks, so we cut each code string into pieces, BPE-encode each distinct 
 tokenizer itself, and reuse its ids. Every id still comes from `tokenizers`; nothing here merges.
 
 How (per block of rows, all steps vectorised over the block):
+0. Split off each row's trailing zero run (three quarters of a smooth chunk's codes) where that is a
+   zero cut: it is looked up by its length alone, so the per-code passes below see only the codes
+   before it. The split is checked like any zero cut; where it fails (15 % of 50 x 32 rows: a long
+   token spans the last nonzero code), both sides' ids are joined and settled on the whole row by
+   the repair of step 2.
 1. Cut where the pre-tokenizer must start a new word (word cuts: never checked) and before every
    zero run inside a word (zero cuts: checked). Look each piece up; unseen pieces go to `tokenizers`.
 2. The block is now a flat token sequence. Every checked boundary between two tokens a | b is tested
@@ -32,9 +37,11 @@ Why the ids are the tokenizer's ids for the whole string:
   crossing pair, so ties go to x's own merge first and to the crossing pair before y's).
   `_compatible` checks every spine pair. By induction over cuts, a sequence whose every checked
   boundary passes is the whole string's BPE; a boundary inside one BPE result needs no check.
+Unseen pieces that are one word each go to the tokenizer's own model, pre-tokenized (`_encode_words`).
 The preconditions (plain BPE, ByteLevel pre-tokenizer with the regex and without a prefix space, no
-normaliser or added tokens, one merge per token, ranks after their parts) are checked from the
-tokenizer's JSON; if one fails, `reason` says which and every string goes to `tokenizers` whole.
+normaliser, added tokens, truncation or padding, one merge per token, ranks after their parts) are
+checked from the tokenizer's JSON (pi05/_fast_merges.py); if one fails, `reason` says which and every
+string goes to `tokenizers` whole.
 """
 
 from __future__ import annotations
