@@ -10,10 +10,10 @@
   normalised and chunked as recipes/experiment_data.py does, fitted on some demos, measured on others.
 - Round-trip RMSE in normalised units at scale 10 (bound: 0.5 / scale per coefficient).
 - Throughput: encode + decode of 10 000 chunks of 50 x 32 with `pi05.fast` (batched, vectorised, with
-  its piece cache over the tokenizer's BPE cold (pieces, windows and spine checks all forgotten), warm
-  from other chunks, warm from the same chunks, and off) against the reference algorithm run per chunk
-  (scipy DCT + `tokenizers` encode / decode + Python chr/ord), alternating in one process, best of 3;
-  every variant must give the reference ids.
+  its piece cache over the tokenizer's BPE cold (pieces, windows and spine checks all forgotten; also
+  with the unseen pieces' BPE on one thread), warm from other chunks, warm from the same chunks, and
+  off) against the reference algorithm run per chunk (scipy DCT + `tokenizers` encode / decode +
+  Python chr/ord), alternating in one process, best of 3; every variant must give the reference ids.
 """
 
 from __future__ import annotations
@@ -201,13 +201,18 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
     cache = tok.bpe_cache
     assert cache is not None and cache.reason is None, cache and cache.reason
     t: dict[str, float] = {
-        k: float("inf") for k in ("ref_enc", "ref_dec", "cold", "steady", "same", "plain", "dec")
+        k: float("inf") for k in ("ref_enc", "ref_dec", "cold", "cold_1", "steady", "same", "plain", "dec")
     }
     same = True
     ref_ids, ref_acts, acts, valid = [], np.zeros(0), np.zeros(0), np.zeros(0, bool)
     for _ in range(repeats):
         ref_ids, ref_acts, re, rd = reference_roundtrip(tok, test)
         t["ref_enc"], t["ref_dec"] = min(t["ref_enc"], re), min(t["ref_dec"], rd)
+        threads, cache.threads = cache.threads, 1
+        cache.clear()
+        dt, ids = _best(lambda: tok.encode(test), 1)
+        t["cold_1"], same = min(t["cold_1"], dt), same and ids == ref_ids
+        cache.threads = threads
         cache.clear()
         dt, ids = _best(lambda: tok.encode(test), 1)
         t["cold"], same = min(t["cold"], dt), same and ids == ref_ids
@@ -231,21 +236,24 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
         "ours_decode_s": t["dec"],
         "ours_encode_s": {
             "cache_cold": t["cold"],
+            "cache_cold_bpe_one_thread": t["cold_1"],
             "cache_warm_other_chunks": t["steady"],
             "cache_warm_same_chunks": t["same"],
             "no_cache": t["plain"],
         },
         "speedup_decode": t["ref_dec"] / t["dec"],
-        "speedup_encode": {k: t["ref_enc"] / t[k] for k in ("cold", "steady", "same", "plain")},
-        "speedup_total": {k: ref / (t[k] + t["dec"]) for k in ("cold", "steady", "same", "plain")},
+        "speedup_encode": {k: t["ref_enc"] / t[k] for k in ("cold", "cold_1", "steady", "same", "plain")},
+        "speedup_total": {k: ref / (t[k] + t["dec"]) for k in ("cold", "cold_1", "steady", "same", "plain")},
         "cache_entries_after_other_chunks": cache.num_entries,
         "ids_identical": bool(same),
         "max_abs_decode_diff": float(np.abs(acts - ref_acts).max()),
         "all_valid": bool(valid.all()),
         "fast_tokens_mean": float(np.mean([len(i) for i in ref_ids])),
-        # Ours sends each batch of new pieces to tokenizers as this many joined strings (one Rayon
-        # task each), so BPE runs on one thread; numpy's matmul uses the BLAS threads.
-        "bpe_strings_per_call": cache.threads,
+        # Ours sends each batch of unseen pieces to tokenizers as this many inputs (one Rayon task
+        # each: BPE on up to this many threads; "cache_cold_bpe_one_thread" uses 1); numpy's matmul
+        # uses the BLAS threads. The reference loop is single-threaded.
+        "bpe_inputs_per_call": cache.threads,
+        "cpu_cores_available": len(os.sched_getaffinity(0)),
         "thread_env": {
             k: os.environ.get(k)
             for k in (
@@ -283,7 +291,8 @@ def main() -> int:
         f"\n{tp['chunks']} chunks of 50x32, best of {tp['repeats']}: reference loop encode "
         f"{tp['reference_encode_s']:.2f} s + decode {tp['reference_decode_s']:.2f} s; ours decode "
         f"{tp['ours_decode_s']:.2f} s ({tp['speedup_decode']:.1f}x), encode: cache cold "
-        f"{enc['cache_cold']:.2f} s ({sp['cold']:.1f}x total), warm from other chunks "
+        f"{enc['cache_cold']:.2f} s ({sp['cold']:.1f}x total; BPE on one thread "
+        f"{enc['cache_cold_bpe_one_thread']:.2f} s, {sp['cold_1']:.1f}x), warm from other chunks "
         f"{enc['cache_warm_other_chunks']:.2f} s ({sp['steady']:.1f}x), warm from the same chunks "
         f"{enc['cache_warm_same_chunks']:.2f} s ({sp['same']:.1f}x), no cache {enc['no_cache']:.2f} s "
         f"({sp['plain']:.1f}x); identical ids: {tp['ids_identical']}"
