@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import sys
@@ -64,6 +65,8 @@ def save(name: str, payload: dict) -> Path:
         "jax": jax.__version__,
         "python": platform.python_version(),
         "command": "python " + " ".join(sys.argv),
+        # Compiler flags change the numbers (e.g. --xla_gpu_enable_triton_gemm=false); keep them with them.
+        "xla_flags": os.environ.get("XLA_FLAGS"),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         **payload,
     }

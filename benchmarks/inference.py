@@ -3,6 +3,7 @@
     python benchmarks/inference.py                 # full size, on the GPU (random bf16 weights)
     python benchmarks/inference.py --config pi05-dummy --image-size 224   # CPU smoke / regression run
     python benchmarks/inference.py --unroll        # unrolled and unstacked (--stacked: the old layout)
+    python benchmarks/inference.py --unstack       # unstacked layers, flow steps in a loop (fast compile)
 
 Three 224 px cameras, 200 prompt tokens (all valid), a 50-step chunk, 10 flow steps, a 12-token subtask.
 Prints a table with the floor computed from this run's measured ceilings: prefix FLOPs (XLA's count)
@@ -92,6 +93,12 @@ def main():
     p.add_argument("--tag", default="")
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
     p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
+    p.add_argument(
+        "--unstack",
+        action="store_true",
+        help="unstacked layers without --unroll: layers still run straight-line, the flow steps in a loop "
+        "(a fraction of the unrolled compile time)",
+    )
     p.add_argument("--skip-infer", action="store_true", help="no hierarchical `infer` (saves its compile)")
     args = p.parse_args()
 
@@ -102,7 +109,7 @@ def main():
     if cfg.max_token_len < 200 + args.subtask_tokens and args.config == "pi05":
         cfg = dataclasses.replace(cfg, max_token_len=200)
     dtype = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
-    unstack = args.unroll and not args.stacked
+    unstack = (args.unroll and not args.stacked) or args.unstack
     print(
         f"device {common.device_name()}  config {cfg.name}  dtype {args.dtype}  "
         f"attn {args.attn}  unroll {args.unroll}  layers {'unstacked' if unstack else 'stacked'}",
