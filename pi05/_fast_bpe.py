@@ -61,7 +61,7 @@ __all__ = ["CachedBpe", "byte_level_tables"]
 _APOSTROPHE = ord("'")
 # Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
 _MAX_ENTRIES = 1 << 21
-_BLOCK_CODES = 1 << 19
+_BLOCK_CODES = 1 << 20
 # Bits of a piece key that count its leading zeros (longer leads take the string path).
 _LEAD_BITS = 16
 
