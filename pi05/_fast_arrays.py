@@ -40,15 +40,18 @@ class KeyTable:
             return out
         mask = (1 << self.log2) - 1
         pos = self._slot(k1, k2)
-        todo = np.arange(k1.size)
+        # The first probe on whole arrays (most keys end there), the rest on the keys still probing.
+        v = self.val[pos]
+        hit = (self.k1[pos] == k1) & (self.k2[pos] == k2) & (v >= 0)
+        out[hit] = v[hit]
+        todo = np.flatnonzero((v >= 0) & ~hit)
+        pos = (pos[todo] + 1) & mask
         while todo.size:
-            p = pos[todo]
-            v = self.val[p]
-            hit = (v >= 0) & (self.k1[p] == k1[todo]) & (self.k2[p] == k2[todo])
+            v = self.val[pos]
+            hit = (v >= 0) & (self.k1[pos] == k1[todo]) & (self.k2[pos] == k2[todo])
             out[todo[hit]] = v[hit]
             go_on = (v >= 0) & ~hit
-            todo = todo[go_on]
-            pos[todo] = (p[go_on] + 1) & mask
+            todo, pos = todo[go_on], (pos[go_on] + 1) & mask
         return out
 
     def put(self, k1: np.ndarray, k2: np.ndarray, val: np.ndarray) -> None:

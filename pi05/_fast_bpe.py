@@ -324,39 +324,35 @@ class CachedBpe:
 
     def _repair(self, flat, nonzero, toks, bad, word, edge) -> tuple[np.ndarray, np.ndarray]:
         """Replace the two tokens at each failing boundary by the BPE of their text, grown to the
-        nearest boundaries where a window may end; return the new tokens and the boundaries to check."""
+        nearest boundaries where a window may end; return the new tokens and the boundaries to check.
+        Windows that overlap, or touch at a boundary that is not a word boundary, are one window; no
+        window holds a word boundary (those are window ends), so windows never cross words."""
         nt = toks.size
         cpos = exclusive_cumsum(self._tok_nchars[toks])  # [nt + 1], the last is the block's end
         aligned = np.append(self._tok_lead[toks], True)
-        safe = aligned & word[cpos]  # never checked, and windows do not cross them
-        ends = aligned & edge[cpos]
-        mark = np.zeros(nt + 1, bool)
-        mark[bad - 1] = True
-        mark[bad] = True
-        prev = np.zeros(nt + 1, bool)
-        while True:
-            prev[1:] = mark[:-1]
-            left = mark & (~prev | safe)
-            right = prev & (~mark | safe)
-            grow_left = np.flatnonzero(left & ~ends)
-            grow_right = right & ~ends
-            if not grow_left.size and not grow_right.any():
-                break
-            mark[grow_left - 1] = True
-            mark |= grow_right
-        s, e = np.flatnonzero(left), np.flatnonzero(right)
-        entry = self._lookup(flat, nonzero, cpos[s], cpos[e] - cpos[s])
+        end_at = np.flatnonzero(aligned & edge[cpos])  # boundaries a window may end at (0 and nt too)
+        lo = end_at[np.searchsorted(end_at, bad - 1, side="right") - 1]
+        hi = end_at[np.searchsorted(end_at, bad + 1)]
+        if lo.size > 1:  # bad is sorted, so lo and hi are too
+            touch = lo[1:] == hi[:-1]
+            safe_touch = aligned[lo[1:]] & word[cpos[lo[1:]]]
+            alone = np.append(True, (lo[1:] > hi[:-1]) | (touch & safe_touch))
+            last = np.append(alone[1:], True)
+            lo, hi = lo[alone], hi[last]
+        entry = self._lookup(flat, nonzero, cpos[lo], cpos[hi] - cpos[lo])
         sl = self._e_len.a[entry]
-        keep = ~mark[:nt]
-        new_len = keep.astype(np.int64)
-        new_len[s] = sl
-        at = exclusive_cumsum(new_len)
+        # Output: kept run 0, window 0, kept run 1, window 1, ..., kept run k.
+        keep_at = np.append(0, hi)
+        keep_len = np.append(lo, nt) - keep_at
+        lens = np.empty(2 * lo.size + 1, np.int64)
+        lens[0::2], lens[1::2] = keep_len, sl
+        at = exclusive_cumsum(lens)
         out = np.empty(int(at[-1]), np.int32)
-        out[at[:-1][keep]] = toks[keep]
-        out[ranges(at[s], sl)] = self._tok.a[ranges(self._e_off.a[entry], sl)]
+        out[ranges(at[:-1][0::2], keep_len)] = toks[ranges(keep_at, keep_len)]
+        out[ranges(at[1:-1:2], sl)] = self._tok.a[ranges(self._e_off.a[entry], sl)]
         need = np.zeros(out.size + 1, bool)
-        need[at[s]] = ~safe[s]
-        need[at[e]] |= ~safe[e]
+        need[at[1:-1:2]] = ~(aligned[lo] & word[cpos[lo]])
+        need[at[2:-1:2]] |= ~(aligned[hi] & word[cpos[hi]])
         return out, need[:-1]
 
     # ---- the piece cache ------------------------------------------------------------------------
@@ -367,7 +363,9 @@ class CachedBpe:
         bits = max(1, (self.max_code + 1).bit_length())
         # A fixed layout, whatever the row length: keys of all calls share one table.
         k1, k2 = 64 // bits, max(0, (64 - _LEAD_BITS) // bits)
-        lead = np.minimum(nonzero[np.searchsorted(nonzero, starts)] - starts, lens)
+        lead = np.zeros(starts.size, np.int64)
+        z = np.flatnonzero(flat[starts] == self.zero)  # most pieces start on a nonzero code
+        lead[z] = np.minimum(nonzero[np.searchsorted(nonzero, starts[z])] - starts[z], lens[z])
         rest_start, rest_len = starts + lead, lens - lead
         packable = (rest_len <= k1 + k2) & (lead < (1 << _LEAD_BITS))
         w1 = np.zeros(starts.size, np.uint64)
