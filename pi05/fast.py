@@ -342,10 +342,14 @@ class FastTokenizer:
         rows = [r if isinstance(r, list) else np.asarray(r, dtype=np.int64).reshape(-1) for r in id_lists]
         lens = np.fromiter(map(len, rows), np.int64, b)
         flat = np.fromiter(itertools.chain.from_iterable(rows), np.int64, int(lens.sum()))
-        row_of = np.repeat(np.arange(b), lens)
+        first_id = np.cumsum(lens) - lens
+
+        def per_row(x: np.ndarray) -> np.ndarray:  # sum of x over each row's ids
+            c = exclusive_cumsum(x)
+            return c[first_id + lens] - c[first_id]
+
         in_vocab = (flat >= 0) & (flat < self.num_ids)
-        ids_ok = np.ones(b, bool)
-        ids_ok[row_of[~in_vocab]] = False
+        ids_ok = per_row(~in_vocab) == 0
         safe = np.where(in_vocab, flat, 0)
         n = t * d
         reasons: dict[int, str] = {
@@ -354,13 +358,12 @@ class FastTokenizer:
         # Rows of ids that are each whole UTF-8 of representable code points (nearly all) come
         # straight from the id -> code points table; the others go through their bytes.
         whole = self._id_whole[safe] & in_vocab
-        simple = ids_ok & (np.bincount(row_of[~whole], minlength=b) == 0)
-        count = np.bincount(row_of, weights=self._cp_len[safe] * in_vocab, minlength=b).astype(np.int64)
+        simple = ids_ok & (per_row(~whole) == 0)
+        count = per_row(self._cp_len[safe] * in_vocab)
         good = simple & (count == n)
         for i in np.flatnonzero(simple & ~good):
             reasons[int(i)] = f"{count[i]} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
         coeff = np.zeros((b, t, d))
-        first_id = np.cumsum(lens) - lens
         good_rows = np.flatnonzero(good)
         step = max(1, _BLOCK_CODES // n)
         flat_coeff = coeff.reshape(-1)
