@@ -71,6 +71,11 @@ class Preset:
     # the image), a cheap way to show the model many more scenes. They join the task's robot data
     # (and HL, WD) at `opening_share` of the full demos' mixture weight.
     openings: dict[str, int] = dataclasses.field(default_factory=dict)
+    # Scene-only web data: per task, this many more training scenes rendered once (no rollout) and
+    # turned into WD items (caption, colour / count / left VQA, detection boxes). Rendering is ~80
+    # scenes/s on 2 CPU cores against ~1 demo opening/s, so this is the cheap way to show the
+    # backbone the thousands of scenes that grounding a named item needs (scripts/probe_vision.py).
+    wd_scenes: dict[str, int] = dataclasses.field(default_factory=dict)
     opening_steps: int = 30
     opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
@@ -105,9 +110,10 @@ class Preset:
                 f"Preset.image_size: expected a multiple of model.patch_size={self.model.patch_size}, "
                 f"got {self.image_size}"
             )
-        unknown = sorted(set(self.openings) - {t for t, _ in self.tasks})
-        if unknown:
-            raise ValueError(f"Preset.openings: {unknown} are not in Preset.tasks")
+        for field in ("openings", "wd_scenes"):
+            unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
+            if unknown:
+                raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
         if self.openings and self.opening_steps < 1:
             raise ValueError(f"Preset.opening_steps: expected >= 1, got {self.opening_steps}")
         if self.control not in ("ee", "joint"):
@@ -159,6 +165,7 @@ class Preset:
             demos=s(self.demos, data, 2),
             task_demos={t: s(n, data, 2) for t, n in self.task_demos.items()},
             openings={t: s(n, data, 2) for t, n in self.openings.items()},
+            wd_scenes={t: s(n, data, 2) for t, n in self.wd_scenes.items()},
             eval_episodes=s(self.eval_episodes, data, 2),
         )
 

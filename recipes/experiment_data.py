@@ -206,6 +206,10 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
             openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", full=False)
             write_episodes(data_dir / f"{kind}-{task_name}-open", openings)
             web += o_web
+        n_wd = preset.wd_scenes.get(task_name, 0)
+        if n_wd:
+            where = f"{task_name}-wd"
+            web += scene_web_items(task, n_wd, seed=seed + 700, size=preset.image_size, where=where)
         write_episodes(data_dir / f"{kind}-{task_name}", episodes)
         write_episodes(data_dir / f"VI-{task_name}", vi)
         _save_web(data_dir / f"WD-{task_name}.npz", web)
@@ -222,6 +226,7 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
             "web_items": len(web),
             "openings": n_open,
             "opening_frames": int(sum(e.length for e in openings)) if n_open else 0,
+            "wd_scenes": n_wd,
             "expert_success": success,
         }
         meta_path.write_text(json.dumps(meta, indent=1))
@@ -255,6 +260,35 @@ def _record(task, eps: list[dict], initial, preset, where: str, *, full: bool = 
         boxes = project_boxes(task, lay, qpos0[i], preset.image_size)
         web += web_items(ep.images[task.robot.base_camera][0], names, boxes, f"{where}[{i}]")
     return episodes, vi, web
+
+
+def scene_web_items(task, n: int, *, seed: int, size: int, where: str, batch: int = 256) -> list[dict]:
+    """WD items of `n` fresh training scenes of `task`, each rendered once at reset (no rollout): the
+    base camera's first frame as the demos record it (uint8), item names and projected boxes."""
+    import jax
+
+    cam = task.robot.base_camera
+
+    @jax.jit
+    def reset(keys):
+        s = jax.vmap(task.reset)(keys)
+        return s, jax.vmap(lambda st: task.images(st)[cam])(s)
+
+    out: list[dict] = []
+    keys = jax.random.split(jax.random.key(seed), n)
+    for start in range(0, n, batch):
+        k = keys[start : start + batch]
+        if k.shape[0] < batch:  # one compiled shape: pad the last batch, drop the extra scenes
+            k = jax.numpy.concatenate([k, keys[: batch - k.shape[0]]])
+        states, images = reset(k)
+        images = ((np.asarray(images) + 1.0) * 127.5).round().astype(np.uint8)
+        qpos = np.asarray(states.data.qpos)
+        for i in range(min(batch, n - start)):
+            lay = jax.tree.map(lambda x, i=i: x[i], states.layout)
+            names = [task.describe(c, kk) for c, kk in zip(lay.item_category, lay.item_colour, strict=True)]
+            boxes = project_boxes(task, lay, qpos[i], size)
+            out += web_items(images[i], names, boxes, f"{where}[{start + i}]")
+    return out
 
 
 def _save_web(path: Path, items: list[dict]) -> None:

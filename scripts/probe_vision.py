@@ -33,10 +33,11 @@ from pi05.siglip import Siglip, SiglipConfig
 from recipes import experiment
 
 
-def scenes(preset, split: str, n: int, seed: int, target: str = "nearest"):
+def scenes(preset, split: str, n: int, seed: int, target: str = "nearest", **task_overrides):
     """Base-camera images [n, s, s, 3] in [-1, 1], the target item's xy [n, 2], its (colour, category)
     [n, 2] and the nearest item's xy [n, 2]."""
-    task = preset.make_task("dishes_in_sink" if target == "nearest" else "language_following", split=split)
+    name = "dishes_in_sink" if target == "nearest" else "language_following"
+    task = preset.make_task(name, split=split, **task_overrides)
 
     def one(k):
         s = task.reset(k)
@@ -112,12 +113,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--target", default="nearest", choices=["nearest", "named"])
     ap.add_argument("--early", action="store_true", help="named: fuse the name into the patch tokens")
+    ap.add_argument(
+        "--distinct-colours", action="store_true", help="named: every item of a scene a different colour"
+    )
     args = ap.parse_args()
     named = args.target == "named"
     p = dataclasses.replace(experiment.PRESETS["tiny"], image_size=args.image_size, palette=args.palette)
     t0 = time.time()
-    x, y, nm, _ = scenes(p, "train", args.scenes, 0, args.target)
-    xe, ye, nme, near_e = scenes(p, "eval", 64, 1, args.target)
+    over = {"distinct_colours": True} if args.distinct_colours else {}
+    x, y, nm, _ = scenes(p, "train", args.scenes, 0, args.target, **over)
+    xe, ye, nme, near_e = scenes(p, "eval", 64, 1, args.target, **over)
     print(f"rendered {args.scenes} + 64 scenes in {time.time() - t0:.0f} s")
     mu, sd = y.mean(0), y.std(0)
     cfg = SiglipConfig(

@@ -196,12 +196,18 @@ def scene_key(key: PRNGKeyArray, split: str) -> tuple[PRNGKeyArray, PRNGKeyArray
 
 
 def sample_items(
-    key: PRNGKeyArray, n: int, allowed: Int[Array, " c"], distinct: bool
+    key: PRNGKeyArray, n: int, allowed: Int[Array, " c"], distinct: bool, distinct_colours: bool = False
 ) -> tuple[Int[Array, " n"], Int[Array, " n"], Float[Array, " n"]]:
-    """Categories, colours and size scales; `distinct` makes each (category, colour) unique."""
+    """Categories, colours and size scales; `distinct` makes each (category, colour) unique and
+    `distinct_colours` each colour (categories may then repeat)."""
     k_cat, k_col, k_scale = jax.random.split(key, 3)
     n_col = len(COLOURS)
-    if distinct:
+    if distinct_colours:
+        if n > n_col:
+            raise ValueError(f"distinct_colours: expected at most {n_col} items (one per colour), got {n}")
+        col = jax.random.permutation(k_col, n_col)[:n]
+        cat = allowed[jax.random.randint(k_cat, (n,), 0, allowed.shape[0])]
+    elif distinct:
         combos = jax.random.permutation(k_cat, allowed.shape[0] * n_col)[:n]
         cat, col = allowed[combos // n_col], combos % n_col
     else:

@@ -53,6 +53,9 @@ class TaskConfig:
     image_size: int = 32
     split: str = "train"
     distinct_items: bool = False
+    # Every item a different colour: at 32 px an item is a few pixels, so its colour is what can tell it
+    # apart; a category alone (cup vs bowl) is a shape of 2-3 pixels.
+    distinct_colours: bool = False
     # "random": every fixture (counter, sink, walls, ...) gets a random tint per scene (domain
     # randomisation); "fixed": fixtures keep the scene's default colours, items and light still vary.
     palette: str = "random"
@@ -182,7 +185,9 @@ class Task:
         k_fix, k_pal, k_light = jax.random.split(k_scene, 3)
         k_cat, k_rest = jax.random.split(k_items)
         body_pos = self._fixtures(k_fix, m.body_pos)
-        cat, col, scale = scene.sample_items(k_cat, self.n_items, self.allowed, self.config.distinct_items)
+        cat, col, scale = scene.sample_items(
+            k_cat, self.n_items, self.allowed, self.config.distinct_items, self.config.distinct_colours
+        )
         size = m.geom_size.at[self.item_geom].set(jnp.asarray(scene.CATEGORY_HALF)[cat] * scale[:, None])
         rgba = m.geom_rgba.at[self.item_geom, :3].set(jnp.asarray(scene.COLOUR_RGB)[col])
         # Fixture palette per scene: every non-item, non-robot geom gets a tinted random colour.

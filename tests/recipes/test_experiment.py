@@ -256,3 +256,18 @@ def test_presets_build_their_models():
     small = zoo.param_counts(experiment_train.model_config(experiment.preset("small")))["total"]
     tiny = zoo.param_counts(experiment_train.model_config(experiment.preset("tiny")))["total"]
     assert small > 10 * tiny
+
+
+def test_scene_web_items_render_fresh_scenes():
+    from embodiments.sim import household
+
+    task = household.make("language_following", image_size=16)
+    items = experiment_data.scene_web_items(task, 3, seed=5, size=16, where="lf-wd", batch=2)
+    scenes = {it["where"] for it in items}
+    assert scenes == {"lf-wd[0]", "lf-wd[1]", "lf-wd[2]"}  # the padded batch's extra scene dropped
+    img = items[0]["images"]["base_0_rgb"]
+    assert img.dtype == np.uint8 and img.shape == (16, 16, 3) and img.max() > img.min()
+    dets = [it for it in items if "boxes" in it]
+    assert len(dets) == 3 and all(np.isfinite(d["boxes"]).all() for d in dets)
+    # Different scenes (not one scene three times).
+    assert len({d["names"][0] + str(d["boxes"][0]) for d in dets}) == 3

@@ -103,3 +103,19 @@ def test_dishes_expert_takes_the_nearest_item_first():
     dist = np.linalg.norm(np.asarray(jax.vmap(t.item_pos)(states))[:, :, :2], axis=-1)
     np.testing.assert_array_equal(np.asarray(item), dist.argmin(-1))
     assert len(set(np.asarray(item).tolist())) > 1  # not simply item 0 every time
+
+
+def test_language_following_items_have_distinct_colours():
+    from embodiments.sim import scene
+
+    keys = jax.random.split(jax.random.key(3), 64)
+    allowed = jax.numpy.arange(4)
+    cats, cols, _ = jax.vmap(lambda k: scene.sample_items(k, 5, allowed, True, True))(keys)
+    cols = np.asarray(cols)
+    assert all(len(set(row)) == 5 for row in cols.tolist())  # no colour twice in a scene
+    assert len(set(np.asarray(cats).ravel().tolist())) > 1
+    # Without the flag, 64 scenes of 5 items repeat some colour (the old, shape-dependent design).
+    _, cols2, _ = jax.vmap(lambda k: scene.sample_items(k, 5, allowed, True, False))(keys)
+    assert any(len(set(row)) < 5 for row in np.asarray(cols2).tolist())
+    with pytest.raises(ValueError, match="distinct_colours"):
+        scene.sample_items(keys[0], 7, allowed, True, True)
