@@ -6,6 +6,9 @@ a sorted key array needs a full re-sort on every growth and a Python dict a Pyth
 
 from __future__ import annotations
 
+import contextlib
+import gc
+
 import numpy as np
 
 _M1 = np.uint64(0x9E3779B97F4A7C15)
@@ -152,3 +155,17 @@ def exclusive_cumsum(x: np.ndarray) -> np.ndarray:
 def text(codes: np.ndarray) -> str:
     """Code points -> str, one UTF-32 decode for all."""
     return np.ascontiguousarray(codes, dtype="<u4").tobytes().decode("utf-32-le")
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """Python's cycle collector paused: building ten thousand id lists (which hold no cycles) would
+    otherwise trigger collections that scan every young list, a third of the lists' cost. Restores
+    the previous state, so a caller that keeps it off is not overridden."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()

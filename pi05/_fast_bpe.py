@@ -53,7 +53,7 @@ import threading
 import numpy as np
 import tokenizers
 
-from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, ranges, text, unique_pairs
+from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, gc_paused, ranges, text, unique_pairs
 from pi05._fast_merges import MergeRules, byte_level_tables, byte_symbols, unsupported
 
 __all__ = ["CachedBpe", "byte_level_tables"]
@@ -287,8 +287,9 @@ class CachedBpe:
         out = np.empty(int(off[-1]), np.int32)
         out[ranges(off[:-1], pre_len)] = pool[ranges(pre_at, pre_len)]
         out[ranges(off[:-1] + pre_len, tail_len)] = self._tok.a[ranges(tail_at, tail_len)]
-        ids = out.tolist()
-        return [ids[a:e] for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+        with gc_paused():
+            ids = out.tolist()
+            return [ids[a:e] for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
 
     def _encode_rows(
         self, flat: np.ndarray, rs: np.ndarray, joined: tuple[np.ndarray, np.ndarray] | None = None
