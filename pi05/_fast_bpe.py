@@ -64,6 +64,9 @@ _MAX_ENTRIES = 1 << 21
 _BLOCK_CODES = 1 << 20
 # Bits of a piece key that count its leading zeros (longer leads take the string path).
 _LEAD_BITS = 16
+# The direct table of short pieces: lead < 2 ** 6, rest of <= 2 codes of <= 8 bits (4 MiB at 7 bits).
+_DIRECT_LEAD_BITS = 6
+_DIRECT_CODE_BITS = 8
 
 
 def _cores() -> int:
@@ -114,6 +117,9 @@ class CachedBpe:
         self._e_off = Grow(np.int64)
         self._e_len = Grow(np.int64)
         self._tail_entry = np.full(0, -1, np.int64)  # zero run length -> entry
+        bits = max(1, (self.max_code + 1).bit_length())
+        size = 1 << (_DIRECT_LEAD_BITS + 2 * bits) if bits <= _DIRECT_CODE_BITS else 0
+        self._direct = np.full(size, -1, np.int32)  # entries stay far below 2 ** 31 (_MAX_ENTRIES)
         self._rules.clear()
 
     @property
@@ -360,14 +366,38 @@ class CachedBpe:
 
     def _lookup(self, flat, nonzero, starts, lens) -> np.ndarray:
         """Cache entries of the pieces `flat[s : s + l]`, encoding the unseen ones. Exact keys: a
-        piece is (leading zero count, rest) with the rest's codes + 1 packed into two uint64."""
+        piece is (leading zero count, rest). Most pieces (four in five on smooth chunks) have a rest
+        of at most 2 codes and a short lead: their key indexes a direct table; the others' rests'
+        codes + 1 are packed into two uint64 for the hash table (or, when too long, a string)."""
         bits = max(1, (self.max_code + 1).bit_length())
-        # A fixed layout, whatever the row length: keys of all calls share one table.
-        k1, k2 = 64 // bits, max(0, (64 - _LEAD_BITS) // bits)
         lead = np.zeros(starts.size, np.int64)
         z = np.flatnonzero(flat[starts] == self.zero)  # most pieces start on a nonzero code
         lead[z] = np.minimum(nonzero[np.searchsorted(nonzero, starts[z])] - starts[z], lens[z])
         rest_start, rest_len = starts + lead, lens - lead
+        entry = np.full(starts.size, -1, np.int64)
+        direct = short = None
+        if bits <= _DIRECT_CODE_BITS:
+            short = np.flatnonzero((rest_len <= 2) & (lead < (1 << _DIRECT_LEAD_BITS)))
+            last = flat.size - 1
+            rl, rs0 = rest_len[short], rest_start[short]
+            c1 = np.where(rl >= 1, flat[np.minimum(rs0, last)].astype(np.int64) + 1, 0)
+            c2 = np.where(rl >= 2, flat[np.minimum(rs0 + 1, last)].astype(np.int64) + 1, 0)
+            direct = lead[short] | (c1 << _DIRECT_LEAD_BITS) | (c2 << (_DIRECT_LEAD_BITS + bits))
+            entry[short] = self._direct[direct]
+        todo = np.flatnonzero(entry < 0)
+        if not todo.size:
+            return entry
+        self._lookup_packed(flat, starts, lens, lead, rest_start, rest_len, entry, todo, bits)
+        if short is not None and direct is not None:
+            self._direct[direct] = entry[short]
+        return entry
+
+    def _lookup_packed(self, flat, starts, lens, lead, rest_start, rest_len, entry, todo, bits) -> None:
+        """Fill `entry[todo]` through the hash table (packable pieces) or the string dict."""
+        starts, lens, lead = starts[todo], lens[todo], lead[todo]
+        rest_start, rest_len = rest_start[todo], rest_len[todo]
+        # A fixed layout, whatever the row length: keys of all calls share one table.
+        k1, k2 = 64 // bits, max(0, (64 - _LEAD_BITS) // bits)
         packable = (rest_len <= k1 + k2) & (lead < (1 << _LEAD_BITS))
         w1 = np.zeros(starts.size, np.uint64)
         w2 = lead.astype(np.uint64) << np.uint64(bits * k2)
@@ -381,22 +411,22 @@ class CachedBpe:
                 w1[sel] |= code << np.uint64(bits * j)
             else:
                 w2[sel] |= code << np.uint64(bits * (j - k1))
-        entry = np.full(starts.size, -1, np.int64)
+        sub = np.full(starts.size, -1, np.int64)
         pk = np.flatnonzero(packable)
         if pk.size:
             found = self._table.get(w1[pk], w2[pk])
-            entry[pk] = found
+            sub[pk] = found
             miss = pk[found < 0]
             if miss.size:
                 first, inv = unique_pairs(w1[miss], w2[miss])
                 rep = miss[first]
                 new = self._add(flat, starts[rep], lens[rep])
                 self._table.put(w1[rep], w2[rep], new)
-                entry[miss] = new[inv]
+                sub[miss] = new[inv]
         strs = np.flatnonzero(~packable)
         if strs.size:
-            entry[strs] = self._lookup_strings(flat, starts[strs], lens[strs])
-        return entry
+            sub[strs] = self._lookup_strings(flat, starts[strs], lens[strs])
+        entry[todo] = sub
 
     def _lookup_strings(self, flat, starts, lens) -> np.ndarray:
         strings = self._strings(flat, starts, lens)
