@@ -363,20 +363,7 @@ class FastTokenizer:
         good = simple & (count == n)
         for i in np.flatnonzero(simple & ~good):
             reasons[int(i)] = f"{count[i]} coefficients, expected time_horizon*action_dim = {t}*{d} = {n}"
-        coeff = np.zeros((b, t, d))
-        good_rows = np.flatnonzero(good)
-        step = max(1, _BLOCK_CODES // n)
-        flat_coeff = coeff.reshape(-1)
-        for s in range(0, good_rows.size, step):
-            blk = good_rows[s : s + step]
-            sel = safe[_ranges(first_id[blk], lens[blk])]
-            # Each id's first code point in the output: its row's start plus the code points before
-            # it in the row (every good row has exactly n).
-            start = exclusive_cumsum(self._cp_len[sel])[:-1]
-            start += np.repeat((blk - np.arange(blk.size)) * n, lens[blk])
-            nz = self._nz_len[sel]
-            at = _ranges(self._nz_off[sel], nz)
-            flat_coeff[np.repeat(start, nz) + self._nz_pos[at]] = self._nz_val[at]
+        byte_rows: dict[int, np.ndarray] = {}  # rows decoded through their bytes: coefficients
         for i in np.flatnonzero(ids_ok & ~simple).tolist():
             ids = np.asarray(rows[i], dtype=np.int64)
             raw = self._id_bytes[_ranges(self._id_offset[ids], self._id_nbytes[ids])].tobytes()
@@ -392,7 +379,7 @@ class FastTokenizer:
             if not self._representable(values).all():
                 reasons[i] = "coefficient outside the representable range"
                 continue
-            coeff[i] = ((values + self.min_token).astype(np.float64) / self.scale).reshape(t, d)
+            byte_rows[i] = ((values + self.min_token).astype(np.float64) / self.scale).reshape(t, d)
         valid = np.ones(b, bool)
         valid[list(reasons)] = False
         if strict and reasons:
@@ -401,11 +388,34 @@ class FastTokenizer:
                 f"{len(reasons)} of {b} FAST sequence(s) are invalid: "
                 + "; ".join(f"row {i}: {reasons[i]}" for i in first)
             )
+        # Block by block: the coefficients go into a small zeroed buffer (in cache), the inverse DCT
+        # writes the output once (a fresh 128 MB array costs a page fault per page touched twice).
+        out = np.empty((b, t, d))
         inverse = dct_matrix(t).T
-        for s in range(0, b, step):  # in place, block by block: coeff becomes the actions
-            coeff[s : s + step] = np.matmul(inverse, coeff[s : s + step])
-        coeff[~valid] = 0.0
-        return coeff, valid
+        step = max(1, _BLOCK_CODES // n)
+        buf = np.zeros((min(step, b), t, d))
+        flat_buf = buf.reshape(-1)
+        good_rows = np.flatnonzero(good)
+        byte_idx = np.array(sorted(byte_rows), np.int64)
+        bounds = np.searchsorted(good_rows, np.arange(0, b + step, step))
+        for k, s in enumerate(range(0, b, step)):
+            e = min(s + step, b)
+            blk = good_rows[bounds[k] : bounds[k + 1]]
+            coeff = buf[: e - s]
+            coeff[:] = 0.0
+            sel = safe[_ranges(first_id[blk], lens[blk])]
+            # Each id's first code point in the block: its row's start plus the code points before
+            # it in the row (every good row has exactly n).
+            start = exclusive_cumsum(self._cp_len[sel])[:-1]
+            start += np.repeat((blk - s - np.arange(blk.size)) * n, lens[blk])
+            nz = self._nz_len[sel]
+            at = _ranges(self._nz_off[sel], nz)
+            flat_buf[np.repeat(start, nz) + self._nz_pos[at]] = self._nz_val[at]
+            for i in byte_idx[np.searchsorted(byte_idx, s) : np.searchsorted(byte_idx, e)].tolist():
+                coeff[i - s] = byte_rows[i]
+            np.matmul(inverse, coeff, out=out[s:e])
+        out[~valid] = 0.0
+        return out, valid
 
     # ---- persistence --------------------------------------------------------------------------------
 
