@@ -206,18 +206,19 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
     }
     same = True
     ref_ids, ref_acts, acts, valid = [], np.zeros(0), np.zeros(0), np.zeros(0, bool)
-    for _ in range(repeats):
+    threads = cache.threads
+    for rep in range(repeats):
         ref_ids, ref_acts, re, rd = reference_roundtrip(tok, test)
         t["ref_enc"], t["ref_dec"] = min(t["ref_enc"], re), min(t["ref_dec"], rd)
-        threads, cache.threads = cache.threads, 1
-        cache.clear()
-        dt, ids = _best(lambda: tok.encode(test), 1)
-        t["cold_1"], same = min(t["cold_1"], dt), same and ids == ref_ids
+        # Cold with the BPE of unseen pieces on one thread and on `threads`, in alternating order
+        # (the first run after the reference loop meets fresh memory).
+        for key, k in (("cold_1", 1), ("cold", threads))[:: 1 if rep % 2 else -1]:
+            cache.threads = k
+            cache.clear()
+            dt, ids = _best(lambda: tok.encode(test), 1)
+            t[key], same = min(t[key], dt), same and ids == ref_ids
         cache.threads = threads
-        cache.clear()
-        dt, ids = _best(lambda: tok.encode(test), 1)
-        t["cold"], same = min(t["cold"], dt), same and ids == ref_ids
-        dt, ids = _best(lambda: tok.encode(test), 2)
+        dt, ids = _best(lambda: tok.encode(test), 2)  # the cache now holds these chunks' pieces
         t["same"], same = min(t["same"], dt), same and ids == ref_ids
         cache.clear()
         tok.encode(other)
