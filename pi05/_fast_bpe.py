@@ -505,18 +505,30 @@ class CachedBpe:
         lists = [words[g[0] : g[-1] + 1] for g in groups]
         ids_out, lens_out = [], []
         for g, enc in zip(groups, self._raw.encode_batch_fast(lists, is_pretokenized=True), strict=True):
-            ids = np.asarray(enc.ids, np.int64)
-            tok_ends = np.cumsum(self._tok_nbytes[ids])
-            piece_ends = np.cumsum(nbytes[g])
-            cut = np.searchsorted(tok_ends, piece_ends)
-            if cut[-1] != ids.size - 1 or (tok_ends[np.minimum(cut, ids.size - 1)] != piece_ends).any():
-                one = self._encode_strings(self._strings(flat, starts[g], lens[g]))
-                ids = np.fromiter((i for x in one for i in x), np.int64)
-                lens_out.append(np.array([len(x) for x in one], np.int64))
-            else:
-                lens_out.append(np.diff(cut, prepend=-1))
+            ids, ln = self._split_back(
+                np.asarray(enc.ids, np.int64),
+                nbytes[g],
+                lambda g=g: self._encode_strings(self._strings(flat, starts[g], lens[g])),
+            )
             ids_out.append(ids)
+            lens_out.append(ln)
         return np.concatenate(ids_out), np.concatenate(lens_out)
+
+    def _split_back(self, ids: np.ndarray, nbytes: np.ndarray, one_by_one) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, ids per piece) of pieces encoded back to back: split where the ids' byte lengths reach
+        each piece's end; if any piece end falls inside a token, `one_by_one()` re-encodes them."""
+        tok_ends = np.cumsum(self._tok_nbytes[ids])
+        piece_ends = np.cumsum(nbytes)
+        cut = np.searchsorted(tok_ends, piece_ends)
+        if cut.size and (
+            cut[-1] != ids.size - 1 or (tok_ends[np.minimum(cut, ids.size - 1)] != piece_ends).any()
+        ):
+            lists = one_by_one()
+            return (
+                np.fromiter((t for x in lists for t in x), np.int64),
+                np.array([len(x) for x in lists], np.int64),
+            )
+        return ids, np.diff(cut, prepend=-1)
 
     def _encode_joined(self, strings: list[str], nbytes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Encode space-free pieces as a few long strings joined by newlines (one call, one string
@@ -530,18 +542,11 @@ class CachedBpe:
             ids = np.asarray(enc, np.int64)
             if self._rules.newline_id is not None:
                 ids = ids[ids != self._rules.newline_id]
-            ends = np.cumsum(self._tok_nbytes[ids])
-            piece_ends = np.cumsum(nbytes[g])
-            cut = np.searchsorted(ends, piece_ends)
-            if cut.size and (
-                cut[-1] != ids.size - 1 or (ends[np.minimum(cut, ends.size - 1)] != piece_ends).any()
-            ):
-                lists = self._encode_strings(strings[g[0] : g[-1] + 1])
-                ids = np.fromiter((t for x in lists for t in x), np.int64)
-                lens_out.append(np.array([len(x) for x in lists], np.int64))
-            else:
-                lens_out.append(np.diff(cut, prepend=-1))
+            ids, ln = self._split_back(
+                ids, nbytes[g], lambda g=g: self._encode_strings(strings[g[0] : g[-1] + 1])
+            )
             ids_out.append(ids)
+            lens_out.append(ln)
         return np.concatenate(ids_out), np.concatenate(lens_out)
 
     def _encode_strings(self, strings: list[str]) -> list[list[int]]:
