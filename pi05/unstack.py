@@ -22,6 +22,8 @@ unrolled, so compile time grows with depth, as `unroll=True` does). Every `pi05`
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -40,10 +42,12 @@ def _check_concrete(tree, caller: str) -> None:
             )
 
 
-def _split[M: eqx.Module](stacked: M, depth: int) -> tuple[M, ...]:
-    """Layer i of every array leaf, each a new buffer (an eager slice copies once, here)."""
+def _split[M: eqx.Module](stacked: M, depth: int) -> Iterator[M]:
+    """Layer i of every array leaf, each a new buffer (an eager slice copies once, here), one layer
+    at a time, so a caller that converts each layer keeps only one unconverted layer alive."""
     dynamic, static = eqx.partition(stacked, eqx.is_array)
-    return tuple(eqx.combine(jax.tree.map(lambda x, i=i: x[i], dynamic), static) for i in range(depth))
+    for i in range(depth):
+        yield eqx.combine(jax.tree.map(lambda x, i=i: x[i], dynamic), static)
 
 
 def _join[M: eqx.Module](layers: tuple[M, ...]) -> M:
@@ -89,7 +93,7 @@ def unstack_layers[M: eqx.Module](model: M) -> M:
     """The same model with each layer (SigLIP and the mixture) in its own buffers; see the module doc.
 
     Eager and one-off: it copies every layer weight once (peak memory = twice the model's layer
-    weights until the stacked model is dropped). Idempotent.
+    weights, plus one layer, until the stacked model is dropped). Idempotent.
     """
     vision, llm = model.vision, model.llm  # type: ignore[attr-defined]
     if is_unstacked(model):
@@ -97,7 +101,7 @@ def unstack_layers[M: eqx.Module](model: M) -> M:
     _check_concrete((vision.blocks, llm.blocks), "unstack_layers")
     vblocks = vision.blocks if isinstance(vision.blocks, tuple) else _split(vision.blocks, vision.depth)
     lblocks = llm.blocks if isinstance(llm.blocks, tuple) else _split(llm.blocks, llm.depth)
-    vblocks = tuple(_fuse_attn(b) for b in vblocks)
+    vblocks = tuple(_fuse_attn(b) for b in vblocks)  # fused as split: one unfused layer alive at a time
     lblocks = tuple(_fuse(b) for b in lblocks)
     return eqx.tree_at(lambda m: (m.vision.blocks, m.llm.blocks), model, (vblocks, lblocks))
 
