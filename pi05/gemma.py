@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from pi05._util import assemble
 from pi05.nn import (
     AdaRMSNorm,
     Embedder,
@@ -172,24 +173,15 @@ class FusedStreamBlock(eqx.Module):
         d = self.qkv.shape[0]
         q = jnp.transpose(self.qkv[:, : n * hd].reshape(d, n, hd), (1, 0, 2))
         kv = jnp.transpose(self.qkv[:, n * hd :].reshape(d, 2, k, hd), (1, 2, 0, 3))
-        blk = object.__new__(StreamBlock)  # __init__ draws random weights; set the given ones instead
-        for name, value in (
-            ("attn_norm", self.attn_norm),
-            ("q", q),
-            ("kv", kv),
-            ("o", self.o.reshape(n, hd, d)),
-            ("ffw_norm", self.ffw_norm),
-            ("mlp", _geglu(self.mlp.gating(), self.mlp.linear)),
-        ):
-            object.__setattr__(blk, name, value)
-        return blk
-
-
-def _geglu(gating, linear) -> GeGLU:
-    g = object.__new__(GeGLU)  # GeGLU.__init__ draws random weights; set the given ones instead
-    object.__setattr__(g, "gating", gating)
-    object.__setattr__(g, "linear", linear)
-    return g
+        return assemble(
+            StreamBlock,
+            attn_norm=self.attn_norm,
+            q=q,
+            kv=kv,
+            o=self.o.reshape(n, hd, d),
+            ffw_norm=self.ffw_norm,
+            mlp=assemble(GeGLU, gating=self.mlp.gating(), linear=self.mlp.linear),
+        )
 
 
 class StreamModulation(eqx.Module):

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from pi05._util import assemble
 from pi05.gemma import Remat
 from pi05.nn import LayerNorm, Linear, dense_init
 from pi05.nn.layers import expand_to
@@ -134,19 +135,17 @@ class FusedAttention(eqx.Module):
         n = self.num_heads
         parts = [self.qkv[:, i * w : (i + 1) * w].reshape(w, n, w // n) for i in range(3)]
         biases = [self.qkv_bias[i * w : (i + 1) * w].reshape(n, w // n) for i in range(3)]
-        mha = object.__new__(MultiHeadAttention)  # __init__ draws random weights; set the given ones
-        for name, value in (
-            ("query", parts[0]),
-            ("query_bias", biases[0]),
-            ("key", parts[1]),
-            ("key_bias", biases[1]),
-            ("value", parts[2]),
-            ("value_bias", biases[2]),
-            ("out", self.out.reshape(n, w // n, w)),
-            ("out_bias", self.out_bias),
-        ):
-            object.__setattr__(mha, name, value)
-        return mha
+        return assemble(
+            MultiHeadAttention,
+            query=parts[0],
+            query_bias=biases[0],
+            key=parts[1],
+            key_bias=biases[1],
+            value=parts[2],
+            value_bias=biases[2],
+            out=self.out.reshape(n, w // n, w),
+            out_bias=self.out_bias,
+        )
 
 
 def _attend(q, k, v, out, out_bias) -> Array:

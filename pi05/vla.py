@@ -33,6 +33,7 @@ import jax.random as jr
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, Shaped
 
 from pi05 import flow
+from pi05._util import assemble
 from pi05.expert import ActionHead, HeadConfig, Suffix
 from pi05.gemma import GemmaConfig, Mixture, Remat, StreamModulation
 from pi05.nn import KVCache, make_attn_mask
@@ -127,10 +128,8 @@ _RUNTIME_FIELDS = {
 
 
 def _with_static(module, **values):
-    out = object.__new__(type(module))
-    for f in dataclasses.fields(module):
-        object.__setattr__(out, f.name, values.get(f.name, getattr(module, f.name)))
-    return out
+    fields = {f.name: values.get(f.name, getattr(module, f.name)) for f in dataclasses.fields(module)}
+    return assemble(type(module), **fields)
 
 
 def with_config(model: VLA, **changes) -> VLA:

@@ -236,7 +236,6 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
 def _record(task, eps: list[dict], initial, preset, where: str, *, full: bool = True):
     """Episodes, VI segments and WD items of one batch of expert rollouts. `full=False` (openings,
     cut mid-task): no done tail to trim and no VI segments."""
-    import jax
 
     layout, qpos0 = initial.layout, np.asarray(initial.data.qpos)
     episodes, vi, web = [], [], []
@@ -255,11 +254,18 @@ def _record(task, eps: list[dict], initial, preset, where: str, *, full: bool = 
                     subtasks=list(ep.subtasks[a:b]),  # type: ignore[index]
                 )
             )
-        lay = jax.tree.map(lambda x, i=i: x[i], layout)
-        names = [task.describe(c, k) for c, k in zip(lay.item_category, lay.item_colour, strict=True)]
-        boxes = project_boxes(task, lay, qpos0[i], preset.image_size)
-        web += web_items(ep.images[task.robot.base_camera][0], names, boxes, f"{where}[{i}]")
+        image = ep.images[task.robot.base_camera][0]
+        web += _scene_items(task, layout, i, qpos0[i], image, preset.image_size, f"{where}[{i}]")
     return episodes, vi, web
+
+
+def _scene_items(task, layout, i: int, qpos: np.ndarray, image: np.ndarray, size: int, where: str):
+    """`web_items` of scene i of a batched layout: its item names and their boxes from `qpos`."""
+    import jax
+
+    lay = jax.tree.map(lambda x: x[i], layout)
+    names = [task.describe(c, k) for c, k in zip(lay.item_category, lay.item_colour, strict=True)]
+    return web_items(image, names, project_boxes(task, lay, qpos, size), where)
 
 
 def scene_web_items(task, n: int, *, seed: int, size: int, where: str, batch: int = 256) -> list[dict]:
@@ -284,10 +290,7 @@ def scene_web_items(task, n: int, *, seed: int, size: int, where: str, batch: in
         images = ((np.asarray(images) + 1.0) * 127.5).round().astype(np.uint8)
         qpos = np.asarray(states.data.qpos)
         for i in range(min(batch, n - start)):
-            lay = jax.tree.map(lambda x, i=i: x[i], states.layout)
-            names = [task.describe(c, kk) for c, kk in zip(lay.item_category, lay.item_colour, strict=True)]
-            boxes = project_boxes(task, lay, qpos[i], size)
-            out += web_items(images[i], names, boxes, f"{where}[{start + i}]")
+            out += _scene_items(task, states.layout, i, qpos[i], images[i], size, f"{where}[{start + i}]")
     return out
 
 
