@@ -46,6 +46,7 @@ string goes to `tokenizers` whole.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import threading
@@ -55,6 +56,7 @@ import tokenizers
 
 from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, gc_paused, ranges, text, unique_pairs
 from pi05._fast_merges import MergeRules, byte_level_tables, byte_symbols, unsupported
+from pi05._fast_zeros import MAX_RUN, ZeroRuns
 
 __all__ = ["CachedBpe", "byte_level_tables"]
 
@@ -97,6 +99,7 @@ class CachedBpe:
             # The same model without pre-tokenizer (`_encode_words`); the ids are the model's.
             raw = {**cfg, "pre_tokenizer": None, "post_processor": None, "decoder": None}
             self._raw = tokenizers.Tokenizer.from_str(json.dumps(raw))
+        self._zeros = self._zero_runs(cfg)
         self._classes: np.ndarray | None = None
         self._pair_cut: np.ndarray | None = None
         self._class5 = np.zeros(0, np.uint8)
@@ -121,6 +124,18 @@ class CachedBpe:
         size = 1 << (_DIRECT_LEAD_BITS + 2 * bits) if bits <= _DIRECT_CODE_BITS else 0
         self._direct = np.full(size, -1, np.int32)  # entries stay far below 2 ** 31 (_MAX_ENTRIES)
         self._rules.clear()
+        if self._zeros is not None:
+            self._zeros.clear()
+
+    def _zero_runs(self, cfg: dict) -> ZeroRuns | None:
+        """Zero runs built from zero-only tokens (pi05/_fast_zeros.py), where the zero is one byte."""
+        if self.reason is not None or not 0 <= self.zero < 0x80 or not self._rules.has_pair_tables:
+            return None
+        _, byte_to_cp = byte_level_tables()
+        sym = chr(int(byte_to_cp[self.zero]))
+        tokens = {len(t): i for t, i in cfg["model"]["vocab"].items() if t and t.count(sym) == len(t)}
+        z = chr(self.zero)
+        return ZeroRuns(self._rules, tokens, lambda lens: self._encode_strings([z * n for n in lens]))
 
     @property
     def num_entries(self) -> int:
@@ -252,7 +267,12 @@ class CachedBpe:
             self._tail_entry = grown
         entry = self._tail_entry[m]
         miss = np.unique(m[entry < 0])
-        if miss.size:
+        if miss.size and self._zeros is not None and self._zero_class() and miss[-1] <= MAX_RUN:
+            lists = self._zeros.encode(miss.tolist())
+            ids_len = np.array([len(x) for x in lists], np.int64)
+            self._tail_entry[miss] = self._append(np.fromiter(itertools.chain(*lists), np.int32), ids_len)
+            entry = self._tail_entry[m]
+        elif miss.size:
             zeros = np.full(int(miss.max()), self.zero, np.int32)
             self._tail_entry[miss] = self._add(zeros, np.zeros(miss.size, np.int64), miss)
             entry = self._tail_entry[m]
@@ -483,10 +503,14 @@ class CachedBpe:
         out = np.zeros(int(off[-1]), np.int32)
         for idx, ids in parts:
             out[ranges(off[idx], ids_len[idx])] = ids
-        new = np.arange(self.num_entries, self.num_entries + m)
-        self._e_off.extend(self._tok.n + off[:-1])
+        return self._append(out, ids_len)
+
+    def _append(self, ids: np.ndarray, ids_len: np.ndarray) -> np.ndarray:
+        """New entries holding `ids` back to back, `ids_len` each; returns their entry numbers."""
+        new = np.arange(self.num_entries, self.num_entries + ids_len.size)
+        self._e_off.extend(self._tok.n + exclusive_cumsum(ids_len)[:-1])
         self._e_len.extend(ids_len)
-        self._tok.extend(out)
+        self._tok.extend(ids)
         return new
 
     def _encode_words(self, codes, nbytes, flat, starts, lens) -> tuple[np.ndarray, np.ndarray]:

@@ -124,6 +124,7 @@ class MergeRules:
         vocab: dict[str, int] = model.get("vocab", {})
         self.tok_nbytes = self.tok_nchars = np.zeros(0, np.int64)
         self.tok_lead = np.zeros(0, bool)
+        self.creator_l = self.creator_r = np.zeros(0, np.int64)
         self.newline_id = None
         if not vocab:
             return "the BPE model has no vocabulary"
@@ -144,6 +145,7 @@ class MergeRules:
             creator_l[ic], creator_r[ic], rank_of[ic] = ia, ib, rank
             seen.add((ia, ib))
         self.num_ids = n
+        self.creator_l, self.creator_r = creator_l, creator_r
         char_to_byte, _ = byte_level_tables()
         nbytes = np.zeros(n, np.int64)
         nchars = np.zeros(n, np.int64)  # UTF-8 lead bytes: the code points a token starts
@@ -182,6 +184,23 @@ class MergeRules:
 
     def _crosses(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Whether some merge (x, y), x on a's right spine and y on b's left spine, would fire."""
+        pair, fires, _ = self._fires(a, b)
+        return np.bincount(pair[fires], minlength=a.size) > 0
+
+    def merges_whole(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """For tokens a, b that are the BPE of their own texts: is the BPE of a's text + b's text the
+        single token merge(a, b)? Exactly when (a, b) is a merge and no other spine pair fires: both
+        sides then evolve alone to a and b (see `_fires`), and the merge (a, b) joins them."""
+        if not self.has_pair_tables or not a.size:
+            return np.zeros(a.size, bool)
+        pair, fires, top = self._fires(a, b)
+        other = np.bincount(pair[fires & ~top], minlength=a.size) > 0
+        whole = np.bincount(pair[fires & top], minlength=a.size) > 0
+        return whole & ~other
+
+    def _fires(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per spine pair (x, y), x on a's right spine and y on b's left spine: (which (a, b) pair it
+        belongs to, whether its merge fires while both sides evolve alone, whether it is (a, b))."""
         r_off, r_tok, r_rank = self._rspine
         l_off, l_tok, l_rank = self._lspine
         ra = r_off[a + 1] - r_off[a]
@@ -194,4 +213,7 @@ class MergeRules:
         y, ry = l_tok[at], l_rank[at]
         m = self._merge_rank[x[row] * self.num_ids + y].astype(np.int64)
         fires = (m >= 0) & (m < rx[row]) & (m <= ry)
-        return np.bincount(pair[row[fires]], minlength=a.size) > 0
+        owner = pair[row]
+        # A spine starts with its token, and spine tokens are distinct: x == a is the top of a's.
+        top = (x[row] == a[owner]) & (y == b[owner])
+        return owner, fires, top

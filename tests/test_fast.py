@@ -340,6 +340,30 @@ def test_cache_splits_off_trailing_zero_runs_both_ways(long_fitted, monkeypatch)
     assert cache.encode(codes) == want
 
 
+@pytest.mark.parametrize("which", ["long_fitted", "wide_fitted", "oracle"])
+def test_zero_runs_are_the_tokenizers_bpe(which, request):
+    """Zero runs are built from the vocabulary's zero-only tokens by the cut rule, without BPE on
+    them (pi05/_fast_zeros.py): every length must be the tokenizer's ids, also with a search that
+    explains no run (every run then comes from tokenizers)."""
+    if which == "oracle" and ORACLE is None:
+        pytest.skip("FAST oracle not found")
+    tok = request.getfixturevalue(which)
+    tok = tok[0] if which == "oracle" else tok
+    cache = tok.bpe_cache
+    assert cache is not None and cache._zeros is not None
+    zeros = cache._zeros
+    lengths = [*range(1, 700), 1000, 1296, 1297, 1600, 2500]
+    z = chr(cache.zero)
+    want = [e.ids for e in tok.bpe.encode_batch([z * n for n in lengths])]
+    cache.clear()
+    assert zeros.encode(lengths[::-1])[::-1] == want
+    assert zeros.encode(lengths) == want  # from the memo
+    zeros.clear()
+    zeros._start = lambda start=zeros._start: (start(), setattr(zeros, "_ok", set()))[0]
+    assert zeros.encode(lengths[200:260]) == want[200:260]
+    assert zeros.fallbacks > 0
+
+
 def test_cache_is_shared_across_row_lengths(long_fitted):
     """One cache serves chunks of any shape: piece keys do not depend on the row length (a layout
     per length once let a long-lead piece of one shape collide with a long piece of another)."""
