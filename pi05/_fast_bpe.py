@@ -69,6 +69,10 @@ _LEAD_BITS = 16
 # The direct table of short pieces: lead < 2 ** 6, rest of <= 2 codes of <= 8 bits (4 MiB at 7 bits).
 _DIRECT_LEAD_BITS = 6
 _DIRECT_CODE_BITS = 8
+# Repair rounds with fewer failing boundaries than 1 / _LOCAL_RATIO of the tokens work near them,
+# looking at most _NEAR tokens away for a window's ends.
+_LOCAL_RATIO = 64
+_NEAR = 16
 
 
 def _cores() -> int:
@@ -335,17 +339,31 @@ class CachedBpe:
             need[first[:-1][check[starts]]] = True
         else:
             toks, need = joined
-        while True:
-            idx = np.flatnonzero(need)
-            if not idx.size:
-                break
+        idx = np.flatnonzero(need)
+        cpos = None  # token starts in codes, once the rounds go local
+        while idx.size:
             bad = idx[~self._compatible(toks[idx - 1], toks[idx])]
             if not bad.size:
                 break
-            toks, need = self._repair(flat, nonzero, toks, bad, word, edge)
+            # The first round of a block touches windows all over it; later ones (and the few
+            # boundaries of a settled tail split) only a few, so they work near them.
+            if cpos is None and bad.size * _LOCAL_RATIO > toks.size:
+                toks, need = self._repair(flat, nonzero, toks, bad, word, edge)
+                idx = np.flatnonzero(need)
+                continue
+            if cpos is None:
+                cpos = exclusive_cumsum(self._tok_nchars[toks])
+            out = self._repair_near(flat, nonzero, toks, cpos, bad, word, edge)
+            if out is None:  # a window reaches past the search: one round on the whole block
+                toks, need = self._repair(flat, nonzero, toks, bad, word, edge)
+                idx, cpos = np.flatnonzero(need), None
+            else:
+                toks, cpos, idx = out
+        if cpos is None:
+            cpos = exclusive_cumsum(self._tok_nchars[toks])
         # Row r + 1 starts at the first token that starts a code point at or after rs[r + 1] (a
         # token holding only the tail of a code point's UTF-8 counts half a code point earlier).
-        at = 2 * exclusive_cumsum(self._tok_nchars[toks])[:-1] - ~self._tok_lead[toks]
+        at = 2 * cpos[:-1] - ~self._tok_lead[toks]
         ends = np.searchsorted(at, 2 * rs[1:])
         return toks, np.concatenate([[0], ends])
 
@@ -381,6 +399,56 @@ class CachedBpe:
         need[at[1:-1:2]] = ~(aligned[lo] & word[cpos[lo]])
         need[at[2:-1:2]] |= ~(aligned[hi] & word[cpos[hi]])
         return out, need[:-1]
+
+    def _repair_near(self, flat, nonzero, toks, cpos, bad, word, edge):
+        """`_repair` for a few failing boundaries: the same windows, found by looking at most
+        `_NEAR` tokens away from each and spliced in, so the round costs one copy of the block's
+        tokens instead of several passes over them. Returns (tokens, their starts in codes [nt + 1],
+        boundaries to check), or None where some window end lies farther away."""
+        nt = toks.size
+        lead = self._tok_lead
+
+        def allowed(j):  # boundary j (0..nt) may end a window (as `end_at` in `_repair`)
+            return np.where(j < nt, lead[toks[np.minimum(j, nt - 1)]], True) & edge[cpos[j]]
+
+        steps = np.arange(_NEAR)
+        back = np.maximum(bad[:, None] - 1 - steps, 0)
+        fwd = np.minimum(bad[:, None] + 1 + steps, nt)
+        ok_b, ok_f = allowed(back), allowed(fwd)
+        if not (ok_b.any(axis=1).all() and ok_f.any(axis=1).all()):
+            return None
+        lo = back[np.arange(bad.size), ok_b.argmax(axis=1)]
+        hi = fwd[np.arange(bad.size), ok_f.argmax(axis=1)]
+
+        def aligned_word(j):  # a word boundary at a code point boundary: never checked
+            return np.where(j < nt, lead[toks[np.minimum(j, nt - 1)]], True) & word[cpos[j]]
+
+        if lo.size > 1:  # the same merging of windows as `_repair`
+            touch = lo[1:] == hi[:-1]
+            alone = np.append(True, (lo[1:] > hi[:-1]) | (touch & aligned_word(lo[1:])))
+            last = np.append(alone[1:], True)
+            lo, hi = lo[alone], hi[last]
+        entry = self._lookup(flat, nonzero, cpos[lo], cpos[hi] - cpos[lo])
+        e_off, e_len = self._e_off.a[entry], self._e_len.a[entry]
+        tok_store = self._tok.a
+        keep_at, keep_end = np.append(0, hi).tolist(), np.append(lo, nt).tolist()
+        w_at, w_end = e_off.tolist(), (e_off + e_len).tolist()
+        blank = np.zeros(int(e_len.max()), np.int64)
+        parts, cparts = [toks[: keep_end[0]]], [cpos[: keep_end[0]]]
+        for k in range(lo.size):  # windows and the kept runs after them: views, one copy at the end
+            parts += [tok_store[w_at[k] : w_end[k]], toks[keep_at[k + 1] : keep_end[k + 1]]]
+            cparts += [blank[: w_end[k] - w_at[k]], cpos[keep_at[k + 1] : keep_end[k + 1]]]
+        cparts.append(cpos[nt:])
+        out, ocpos = np.concatenate(parts), np.concatenate(cparts)
+        # New index of each window's first token, and of the token after it; the windows' starts.
+        start = lo + exclusive_cumsum(e_len - (hi - lo))[:-1]
+        end = start + e_len
+        inside = ranges(start, e_len)
+        n_in = self._tok_nchars[out[inside]]
+        before = exclusive_cumsum(n_in)[:-1]
+        ocpos[inside] = np.repeat(cpos[lo] - before[exclusive_cumsum(e_len)[:-1]], e_len) + before
+        check = np.concatenate([start[~aligned_word(lo)], end[~aligned_word(hi) & (end < out.size)]])
+        return out, ocpos, np.unique(check)
 
     # ---- the piece cache ------------------------------------------------------------------------
 

@@ -452,6 +452,30 @@ def test_cache_matches_tokenizers_near_zero(long_fitted, wide_fitted, seed, p_ze
     assert tok.bpe_cache.encode(codes[::-1]) == _plain_ids(tok, codes[::-1])  # warm
 
 
+@pytest.mark.parametrize(("near_tokens", "local_ratio"), [(1, 1), (2, 1), (16, 1), (16, 10**9)])
+def test_repair_rounds_near_and_whole_agree(long_fitted, wide_fitted, monkeypatch, near_tokens, local_ratio):
+    """Repair rounds with few failing boundaries work near them (`_repair_near`), falling back to a
+    round over the whole block where a window end lies farther than `_NEAR` tokens: every mix of
+    the two (always near, near with 1-2 tokens of search so the fallback runs, never near) must
+    give the tokenizer's ids on rows where most cuts fail, and on smooth chunks."""
+    from pi05 import _fast_bpe
+
+    monkeypatch.setattr(_fast_bpe, "_NEAR", near_tokens)
+    monkeypatch.setattr(_fast_bpe, "_LOCAL_RATIO", local_ratio)
+    for tok in (long_fitted, wide_fitted):
+        zero = -tok.min_token
+        near = [c for c in range(max(0, zero - 8), zero + 9) if tok.representable[c]]
+        for seed, p_zero in ((0, 0.3), (1, 0.6), (2, 0.85)):
+            codes = _near_zero_rows(seed, p_zero, near, zero, n_rows=6, length=300)
+            tok.bpe_cache.clear()
+            assert tok.bpe_cache.encode(codes) == _plain_ids(tok, codes)
+        x = smooth_chunks(np.random.default_rng(4), 100, 40, 4)
+        x = x[tok.representable_mask(x)]
+        codes = tok.quantize(x).reshape(x.shape[0], -1) - tok.min_token
+        tok.bpe_cache.clear()
+        assert tok.bpe_cache.encode(codes) == _plain_ids(tok, codes)
+
+
 def test_exactness_tests_catch_a_broken_cut_rule(long_fitted, monkeypatch):
     """The checks are what make the ids exact: a cache that trusts every cut (no merge-crossing
     check) gives other ids on smooth chunks and on near-zero rows, so the tests above would fail."""
