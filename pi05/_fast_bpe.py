@@ -73,6 +73,10 @@ _DIRECT_CODE_BITS = 8
 # looking at most _NEAR tokens away for a window's ends.
 _LOCAL_RATIO = 64
 _NEAR = 16
+# A failed tail split is settled on a segment: back to a word boundary among the last _SETTLE_BACK
+# ids before it, forward over the first _SETTLE_TAIL ids of the zero run.
+_SETTLE_BACK = 64
+_SETTLE_TAIL = 2
 
 
 def _cores() -> int:
@@ -246,15 +250,12 @@ class CachedBpe:
         zc = self._zero_class()
         if not zc or n < 3:
             return q
-        nz = np.flatnonzero(v.reshape(-1) != self.zero)
-        if not nz.size:
-            return q
-        row = nz // n
-        last_of_row = np.flatnonzero(np.append(row[1:] != row[:-1], True))
-        rows = row[last_of_row]
-        s = nz[last_of_row] - rows * n + 1  # one past the last nonzero
-        good = (s >= 2) & (s < n)
-        rows, s = rows[good], s[good]
+        # The last nonzero of each row: the first of the reversed row (argmax stops at it).
+        rev = v[:, ::-1] != self.zero
+        k = rev.argmax(axis=1)
+        s = n - k  # one past the last nonzero
+        rows = np.flatnonzero(rev[np.arange(b), k] & (s >= 2) & (s < n))
+        s = s[rows]
         c5, _ = self._class_tables()
         base = rows * n + s
         flat = v.reshape(-1)
@@ -298,16 +299,8 @@ class CachedBpe:
         redo, redo_entry = tail[~ok], tail_entry[~ok]
         tail, tail_entry = tail[ok], tail_entry[ok]
         if redo.size:
-            pl, tl = pre_len[redo], self._e_len.a[redo_entry]
-            o2 = exclusive_cumsum(pl + tl)
-            t2 = np.empty(int(o2[-1]), np.int32)
-            t2[ranges(o2[:-1], pl)] = toks[ranges(pre_at[redo], pl)]
-            t2[ranges(o2[:-1] + pl, tl)] = self._tok.a[ranges(self._e_off.a[redo_entry], tl)]
-            need = np.zeros(t2.size, bool)
-            need[o2[:-1] + pl] = True
-            rs2 = np.arange(redo.size + 1) * n
-            t2, r2 = self._encode_rows(v[rows[redo]].reshape(-1), rs2, (t2, need))
-            pre_at[redo], pre_len[redo] = toks.size + r2[:-1], np.diff(r2)
+            t2, a2, l2 = self._settle(v[rows[redo]], q[redo], toks, pre_at[redo], pre_len[redo], redo_entry)
+            pre_at[redo], pre_len[redo] = toks.size + a2, l2
             pool = np.concatenate([toks, t2])
         tail_len = np.zeros(rows.size, np.int64)
         tail_len[tail] = self._e_len.a[tail_entry]
@@ -320,6 +313,75 @@ class CachedBpe:
         with gc_paused():
             ids = out.tolist()
             return [ids[a:e] for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+
+    def _settle(self, v, q, toks, pre_at, pre_len, tail_entry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows `v` whose split at q failed its check: (their ids back to back, each row's first id,
+        id counts). Only a segment around the split is settled: from the last word boundary among
+        the row's last `_SETTLE_BACK` ids before it (the pre-tokenizer starts a word there, so no
+        window crosses it; the row's start if none) to the end of the first `_SETTLE_TAIL` ids of
+        the zero run after it. That end is a zero cut, checked like any other: rows that fail it are
+        settled again up to the row's end."""
+        b, n = v.shape
+        flat = v.reshape(-1)
+        tail_tok = self._tok.a
+        t_off, t_len = self._e_off.a[tail_entry], self._e_len.a[tail_entry]
+        # Candidate segment starts: the boundaries before each of the row's last k pre ids.
+        k = np.minimum(pre_len, _SETTLE_BACK)
+        cand = ranges(pre_at + pre_len - k, k)
+        owner = np.repeat(np.arange(b), k)
+        nch = self._tok_nchars[toks[cand]]
+        cs = np.cumsum(nch)
+        row_end = np.repeat(cs[np.cumsum(k) - 1], k)
+        c = np.repeat(q, k) - (row_end - cs + nch)  # code offset of each candidate in its row
+        class5, pair_cut = self._class_tables()
+        at = owner * n + c
+        left = class5[flat[np.maximum(at - 1, 0)]]
+        word = (c == 0) | (self._tok_lead[toks[cand]] & pair_cut[left * 5 + class5[flat[at]]])
+        start_j, start_c = np.zeros(b, np.int64), np.zeros(b, np.int64)  # row start if none
+        hit = np.flatnonzero(word)  # in row order: the last write per row is its last hit
+        start_j[owner[hit]] = (cand - np.repeat(pre_at, k))[hit]
+        start_c[owner[hit]] = c[hit]
+
+        def segments(sel, keep):
+            """Settle rows `sel` from start to `keep` tail ids: (ids, first id per row [len + 1])."""
+            pj, pa, pl = start_j[sel], pre_at[sel], pre_len[sel]
+            head = pl - pj
+            o = exclusive_cumsum(head + keep)
+            t = np.empty(int(o[-1]), np.int32)
+            t[ranges(o[:-1], head)] = toks[ranges(pa + pj, head)]
+            t[ranges(o[:-1] + head, keep)] = tail_tok[ranges(t_off[sel], keep)]
+            need = np.zeros(t.size, bool)
+            need[o[:-1] + head] = True
+            end = q[sel] + np.bincount(
+                np.repeat(np.arange(sel.size), keep),
+                self._tok_nchars[t[ranges(o[:-1] + head, keep)]],
+                sel.size,
+            ).astype(np.int64)
+            seg_len = end - start_c[sel]
+            seg = flat[ranges(sel * n + start_c[sel], seg_len)]
+            return self._encode_rows(seg, exclusive_cumsum(seg_len), (t, need))
+
+        rows_all = np.arange(b)
+        keep = np.minimum(t_len, max(1, _SETTLE_TAIL))
+        t_seg, r_seg = segments(rows_all, keep)
+        seg_at, seg_len = r_seg[:-1], np.diff(r_seg)
+        rest = np.flatnonzero(keep < t_len)
+        if rest.size:
+            ok = self._segment_end_ok(t_seg[r_seg[rest + 1] - 1], tail_tok[t_off[rest] + keep[rest]])
+            again = rest[~ok]
+            if again.size:
+                keep[again] = t_len[again]
+                t3, r3 = segments(again, keep[again])
+                seg_at[again], seg_len[again] = t_seg.size + r3[:-1], np.diff(r3)
+                t_seg = np.concatenate([t_seg, t3])
+        # Each row: its pre ids before the segment, the segment's ids, the zero run's ids after it.
+        pj, rl = start_j, t_len - keep
+        o = exclusive_cumsum(pj + seg_len + rl)
+        out = np.empty(int(o[-1]), np.int32)
+        out[ranges(o[:-1], pj)] = toks[ranges(pre_at, pj)]
+        out[ranges(o[:-1] + pj, seg_len)] = t_seg[ranges(seg_at, seg_len)]
+        out[ranges(o[:-1] + pj + seg_len, rl)] = tail_tok[ranges(t_off + keep, rl)]
+        return out, o[:-1], np.diff(o)
 
     def _encode_rows(
         self, flat: np.ndarray, rs: np.ndarray, joined: tuple[np.ndarray, np.ndarray] | None = None
@@ -649,3 +711,7 @@ class CachedBpe:
 
     def _compatible(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return self._rules.compatible(a, b)
+
+    def _segment_end_ok(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The check at a settled segment's end (its own method so tests can fail it)."""
+        return self._compatible(a, b)

@@ -364,6 +364,31 @@ def test_zero_runs_are_the_tokenizers_bpe(which, request):
     assert zeros.fallbacks > 0
 
 
+@pytest.mark.parametrize(("back", "tail_ids"), [(1, 1), (4, 1), (64, 2), (64, 10**6)])
+def test_failed_tail_splits_settle_on_segments(long_fitted, monkeypatch, back, tail_ids):
+    """A failed tail split is settled on a segment from a word boundary before it (the row start if
+    none among the last `back` ids) over the first `tail_ids` ids of the zero run; where the
+    segment's end fails its check, the row is settled to its end. Each mix gives the tokenizer's
+    ids, cold and warm."""
+    from pi05 import _fast_bpe
+
+    monkeypatch.setattr(_fast_bpe, "_SETTLE_BACK", back)
+    monkeypatch.setattr(_fast_bpe, "_SETTLE_TAIL", tail_ids)
+    tok = long_fitted
+    cache = tok.bpe_cache
+    assert cache is not None
+    x = smooth_chunks(np.random.default_rng(8), 300, 40, 4)
+    codes = tok.quantize(x[tok.representable_mask(x)]).reshape(-1, 160) - tok.min_token
+    want = _plain_ids(tok, codes)
+    cache.clear()
+    assert cache.encode(codes) == want
+    assert cache.encode(codes[::-1]) == want[::-1]
+    if tail_ids == 1:  # every segment end fails: all rows go on to their end
+        monkeypatch.setattr(cache, "_segment_end_ok", lambda a, b: np.zeros(a.size, bool))
+        cache.clear()
+        assert cache.encode(codes) == want
+
+
 def test_cache_is_shared_across_row_lengths(long_fitted):
     """One cache serves chunks of any shape: piece keys do not depend on the row length (a layout
     per length once let a long-lead piece of one shape collide with a long piece of another)."""
