@@ -20,6 +20,9 @@ _NO_RANK = np.int64(1) << np.int64(62)
 _MAX_COMPAT_IDS = 4096
 # Pairs checked per vectorised step of `compatible` (bounds the spine-pair temporaries).
 _COMPAT_STEP = 1 << 13
+# Up to this many ids, every pair is checked once when the rules are built (`_all_pairs`, ~60 ms
+# and num_ids ** 2 bytes at 2048 ids); above, pairs are checked as they come and memoised.
+_ALL_PAIRS_IDS = 2048
 
 
 @functools.lru_cache(maxsize=1)
@@ -109,6 +112,8 @@ class MergeRules:
         self.bpe = bpe
         self.num_ids = 0
         self.reason = self._build(model)
+        self._all = self.has_pair_tables and 0 < self.num_ids <= _ALL_PAIRS_IDS
+        self._compat = self._all_pairs() if self._all else np.zeros(0, np.int8)
         self.clear()
 
     @property
@@ -116,9 +121,41 @@ class MergeRules:
         return self.reason is None and self.num_ids <= _MAX_COMPAT_IDS
 
     def clear(self) -> None:
-        """Forget the memo of checked pairs (0 unknown, 1 compatible, 2 a merge crosses)."""
+        """Forget the memo of checked pairs (0 unknown, 1 compatible, 2 a merge crosses); a table of
+        all pairs (small vocabularies) is a fact about the tokenizer and stays."""
+        if not self._all:
+            n = self.num_ids
+            self._compat = np.zeros(n * n if self.has_pair_tables else 0, np.int8)
+
+    def _all_pairs(self) -> np.ndarray:
+        """`compatible`'s answer for every pair at once, as its memo (1 compatible, 2 a merge crosses):
+        the same test as `_crosses`, in two steps over whole rows. G[b, x] = lowest rank of a merge
+        (x, y), y on b's left spine, that fires on b's side (rank <= ry); a merge crosses (a, b) iff
+        G[b, x] < rx for some x on a's right spine. Spines are walked by depth, so every step is one
+        gather of whole rows."""
         n = self.num_ids
-        self._compat = np.zeros(n * n if self.has_pair_tables else 0, np.int8)
+        inf = np.int16(np.iinfo(np.int16).max)  # ranks < num_ids <= _ALL_PAIRS_IDS
+
+        def by_depth(spine):
+            off, tok, rank = spine
+            ln = np.diff(off)
+            for d in range(int(ln.max())):
+                own = np.flatnonzero(ln > d)
+                yield own, tok[off[own] + d], np.minimum(rank[off[own] + d], inf).astype(np.int16)
+
+        rank_yx = np.full(n * n, inf, np.int16)  # [y, x]: the rank of merge (x, y)
+        rank_yx[self.creator_r[self._made] * n + self.creator_l[self._made]] = self._rank_of[self._made]
+        rank_yx = rank_yx.reshape(n, n)
+        g = np.full((n, n), inf, np.int16)  # [b, x]
+        for own, y, ry in by_depth(self._lspine):
+            rows = rank_yx[y]
+            rows[rows > ry[:, None]] = inf
+            g[own] = np.minimum(g[own], rows)
+        g = np.ascontiguousarray(g.T)  # [x, b]
+        crosses = np.zeros((n, n), bool)  # [a, b]
+        for own, x, rx in by_depth(self._rspine):
+            crosses[own] |= g[x] < rx[:, None]
+        return np.where(crosses.reshape(-1), 2, 1).astype(np.int8)
 
     def _build(self, model: dict) -> str | None:
         vocab: dict[str, int] = model.get("vocab", {})
@@ -160,6 +197,7 @@ class MergeRules:
         self.newline_id = vocab.get(newline)
         if n <= _MAX_COMPAT_IDS:
             made = np.flatnonzero(creator_l >= 0)
+            self._made, self._rank_of = made, rank_of
             self._merge_rank = np.full(n * n, -1, np.int16 if n < (1 << 15) else np.int32)
             self._merge_rank[creator_l[made] * n + creator_r[made]] = rank_of[made]
             self._rspine = _spines(creator_r, rank_of)
@@ -175,6 +213,8 @@ class MergeRules:
             return np.ones(0, bool)
         n = self.num_ids
         code = a.astype(np.int64) * n + b
+        if self._all:
+            return self._compat[code] == 1
         state = self._compat[code]
         unknown = np.unique(code[state == 0])
         for s in range(0, unknown.size, _COMPAT_STEP):

@@ -45,10 +45,13 @@ class ZeroRuns:
         self._rules = rules
         self._encode = encode
         self._tokens = zero_tokens
+        # Facts about the tokenizer, found once: the short runs, the singles, the joinable pairs.
+        self._base = self._start()
         self.clear()
 
     def clear(self) -> None:
-        self._memo: dict[int, list[int]] | None = None
+        """Forget the runs found since (the tables made at construction stay)."""
+        self._memo = dict(self._base)
         self.fallbacks = 0  # runs no split explained (sent to tokenizers)
 
     def _start(self) -> dict[int, list[int]]:
@@ -81,8 +84,6 @@ class ZeroRuns:
         return memo
 
     def encode(self, lengths: list[int]) -> list[list[int]]:
-        if self._memo is None:
-            self._memo = self._start()
         for n in sorted(set(lengths)):
             self._run(n)
         return [self._memo[n] for n in lengths]
@@ -90,7 +91,6 @@ class ZeroRuns:
     def _run(self, n: int) -> None:
         """Fill memo[n], the shorter runs it needs first (an explicit stack: runs may be long)."""
         memo = self._memo
-        assert memo is not None
         stack = [n]
         while stack:
             m = stack[-1]

@@ -341,7 +341,7 @@ def test_cache_splits_off_trailing_zero_runs_both_ways(long_fitted, monkeypatch)
 
 
 @pytest.mark.parametrize("which", ["long_fitted", "wide_fitted", "oracle"])
-def test_zero_runs_are_the_tokenizers_bpe(which, request):
+def test_zero_runs_are_the_tokenizers_bpe(which, request, monkeypatch):
     """Zero runs are built from the vocabulary's zero-only tokens by the cut rule, without BPE on
     them (pi05/_fast_zeros.py): every length must be the tokenizer's ids, also with a search that
     explains no run (every run then comes from tokenizers)."""
@@ -359,7 +359,7 @@ def test_zero_runs_are_the_tokenizers_bpe(which, request):
     assert zeros.encode(lengths[::-1])[::-1] == want
     assert zeros.encode(lengths) == want  # from the memo
     zeros.clear()
-    zeros._start = lambda start=zeros._start: (start(), setattr(zeros, "_ok", set()))[0]
+    monkeypatch.setattr(zeros, "_ok", set())
     assert zeros.encode(lengths[200:260]) == want[200:260]
     assert zeros.fallbacks > 0
 
@@ -387,6 +387,23 @@ def test_failed_tail_splits_settle_on_segments(long_fitted, monkeypatch, back, t
         monkeypatch.setattr(cache, "_segment_end_ok", lambda a, b: np.zeros(a.size, bool))
         cache.clear()
         assert cache.encode(codes) == want
+
+
+@pytest.mark.parametrize("which", ["long_fitted", "wide_fitted"])
+def test_table_of_all_pairs_is_the_spine_check(which, request):
+    """Small vocabularies get every pair's merge-crossing check at construction (two steps over whole
+    rows); it must be the pairwise spine check `_crosses` on every pair."""
+    tok = request.getfixturevalue(which)
+    rules = tok.bpe_cache._rules
+    assert rules._all
+    n = rules.num_ids
+    a, b = np.divmod(np.arange(n * n), n)
+    step = 1 << 16
+    crosses = np.concatenate(
+        [rules._crosses(a[s : s + step], b[s : s + step]) for s in range(0, n * n, step)]
+    )
+    np.testing.assert_array_equal(rules._compat, np.where(crosses, 2, 1))
+    assert 0.01 < crosses.mean() < 0.99
 
 
 def test_cache_is_shared_across_row_lengths(long_fitted):
