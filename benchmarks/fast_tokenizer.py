@@ -10,10 +10,13 @@
   normalised and chunked as recipes/experiment_data.py does, fitted on some demos, measured on others.
 - Round-trip RMSE in normalised units at scale 10 (bound: 0.5 / scale per coefficient).
 - Throughput: encode + decode of 10 000 chunks of 50 x 32 with `pi05.fast` (batched, vectorised, with
-  its piece cache over the tokenizer's BPE cold (pieces, windows and spine checks all forgotten; also
+  its piece cache over the tokenizer's BPE cold (pieces, windows and zero runs forgotten; also
   with the unseen pieces' BPE on one thread), warm from other chunks, warm from the same chunks, and
   off) against the reference algorithm run per chunk (scipy DCT + `tokenizers` encode / decode +
   Python chr/ord), alternating in one process, best of 3; every variant must give the reference ids.
+  The tables that depend only on the tokenizer (every pair's merge-crossing check, the zero-run
+  tables) are built at load and kept by `clear()`: the load time from disk is reported next to the
+  reference's (`tokenizers.Tokenizer.from_file`).
 """
 
 from __future__ import annotations
@@ -187,6 +190,18 @@ def _best(f, repeats: int) -> tuple[float, Any]:
     return best, out
 
 
+def load_times(tok: fast.FastTokenizer, repeats: int = 5) -> dict[str, float]:
+    """Best-of-`repeats` seconds to load `tok` from disk: `fast.load` (ours, with the cache's tables)
+    and `tokenizers.Tokenizer.from_file` (what the reference processor loads)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        tok.save(d)
+        ours, _ = _best(lambda: fast.load(d), repeats)
+        reference, _ = _best(lambda: tokenizers.Tokenizer.from_file(str(Path(d) / "tokenizer.json")), repeats)
+    return {"ours": ours, "reference": reference}
+
+
 def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
     """Ours and the reference loop in one process, alternating, best of `repeats`. Ours is timed with
     the piece cache cold (fresh), warm from other chunks of the same distribution (a data pipeline in
@@ -199,6 +214,7 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
     other = smooth_trajectories(rng, n, 50, 32)
     other = other[tok.representable_mask(other)]
     plain = fast.FastTokenizer(tok.bpe, scale=10, vocab_size=2048, min_token=tok.min_token, cache=False)
+    load_s = load_times(tok)
     cache = tok.bpe_cache
     assert cache is not None and cache.reason is None, cache and cache.reason
     t: dict[str, float] = {
@@ -233,6 +249,11 @@ def throughput(rng, n: int, n_train: int, repeats: int) -> dict:
         "chunks": len(test),
         "shape": [50, 32],
         "repeats": repeats,
+        # Loading the tokenizer from disk: ours builds tables that depend only on the tokenizer (the
+        # merge-crossing check of every token pair, the zero-run tables), which `clear()` keeps, so
+        # the cold encode does not pay them; the reference loads tokenizer.json alone.
+        "ours_load_s": load_s["ours"],
+        "reference_load_s": load_s["reference"],
         "reference_encode_s": t["ref_enc"],
         "reference_decode_s": t["ref_dec"],
         "ours_decode_s": t["dec"],
@@ -297,7 +318,8 @@ def main() -> int:
         f"{enc['cache_cold_bpe_one_thread']:.2f} s, {sp['cold_1']:.1f}x), warm from other chunks "
         f"{enc['cache_warm_other_chunks']:.2f} s ({sp['steady']:.1f}x), warm from the same chunks "
         f"{enc['cache_warm_same_chunks']:.2f} s ({sp['same']:.1f}x), no cache {enc['no_cache']:.2f} s "
-        f"({sp['plain']:.1f}x); identical ids: {tp['ids_identical']}"
+        f"({sp['plain']:.1f}x); identical ids: {tp['ids_identical']}; load from disk: ours "
+        f"{tp['ours_load_s']:.3f} s, reference tokenizer {tp['reference_load_s']:.3f} s"
     )
     result = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
