@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -95,16 +96,21 @@ class RobotDataset:
         self._cum = np.cumsum(self.lengths)
         self._cache: dict[int, Episode] = {}
         self._cache_size = cache
+        self._lock = threading.Lock()
 
     def _episode(self, i: int) -> Episode:
         cache = getattr(self, "_cache", None)
-        if cache is not None and i in cache:
-            return cache[i]
+        hit = None if cache is None else cache.get(i)  # one lookup: another thread may evict `i`
+        if hit is not None:
+            return hit
         ep = validate(self.episodes[i])
         if cache is not None:
-            if len(cache) >= self._cache_size:
-                cache.pop(next(iter(cache)))
-            cache[i] = ep
+            # The loader's worker threads share this cache: evict and insert under a lock (two threads
+            # evicting the same oldest entry raised KeyError in a main-job run).
+            with self._lock:
+                while cache and len(cache) >= self._cache_size:
+                    cache.pop(next(iter(cache)), None)
+                cache[i] = ep
         return ep
 
     def __len__(self) -> int:

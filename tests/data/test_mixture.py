@@ -142,3 +142,26 @@ def test_episode_format_round_trip(tmp_path):
     np.testing.assert_array_equal(back.actions, eps[1].actions)
     np.testing.assert_array_equal(back.images["base_0_rgb"], eps[1].images["base_0_rgb"])
     assert back.subtasks == list(eps[1].subtasks) and back.prompt == eps[1].prompt
+
+
+def test_episode_cache_is_safe_across_loader_threads():
+    """The loader's worker threads share a source's episode cache; concurrent evictions must not race
+    (two threads evicting the same oldest entry raised KeyError in a main-job run)."""
+    import concurrent.futures as cf
+    import sys
+
+    ds = RobotDataset([_ep(where=f"ep-{i}") for i in range(16)], horizon=2, cache=2)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as possible: makes a race show at once
+    try:
+
+        def hammer(seed):
+            rng = np.random.default_rng(seed)
+            return [ds.sample(rng)["where"] for _ in range(3000)]
+
+        with cf.ThreadPoolExecutor(4) as pool:
+            results = list(pool.map(hammer, range(4)))
+    finally:
+        sys.setswitchinterval(old)
+    assert all(len(r) == 3000 for r in results)
+    assert len(ds._cache) <= 2
