@@ -310,9 +310,8 @@ class CachedBpe:
         out = np.empty(int(off[-1]), np.int32)
         out[ranges(off[:-1], pre_len)] = pool[ranges(pre_at, pre_len)]
         out[ranges(off[:-1] + pre_len, tail_len)] = self._tok.a[ranges(tail_at, tail_len)]
-        with gc_paused():
-            ids = out.tolist()
-            return [ids[a:e] for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+        with gc_paused():  # one list per row: faster than slicing one big list (and freeing it)
+            return [out[a:e].tolist() for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
 
     def _settle(self, v, q, toks, pre_at, pre_len, tail_entry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rows `v` whose split at q failed its check: (their ids back to back, each row's first id,
