@@ -77,13 +77,14 @@ class KeyTable:
         while todo.size:
             p = pos[todo]
             free = self.val[p] < 0
-            # One winner per free slot; the others probe on.
-            _, first = np.unique(p[free], return_index=True)
-            win = todo[np.flatnonzero(free)[first]]
-            self.k1[pos[win]], self.k2[pos[win]], self.val[pos[win]] = k1[win], k2[win], val[win]
-            placed = np.zeros(k1.size, bool)
-            placed[win] = True
-            todo = todo[~placed[todo]]
+            # One winner per free slot, without a sort: each writes its index there, the last
+            # write stays; the keys are distinct, so everyone else probes on.
+            cand, pc = todo[free], p[free]
+            self.val[pc] = cand
+            won = self.val[pc] == cand
+            win, wp = cand[won], pc[won]
+            self.k1[wp], self.k2[wp], self.val[wp] = k1[win], k2[win], val[win]
+            todo = np.concatenate([todo[~free], cand[~won]])
             pos[todo] = (pos[todo] + 1) & mask
         self.size += k1.size
 
