@@ -573,3 +573,23 @@ def test_decode_table_path_equals_byte_path(oracle):
     np.testing.assert_array_equal(fast_valid, slow_valid)
     np.testing.assert_array_equal(fast_acts, slow_acts)
     assert not tok._id_whole.all()  # the oracle has ids that are part of a UTF-8 sequence
+
+
+def test_key_table_put_get_and_growth():
+    """The cache's hash table: exact keys, values kept through growth, absent keys -1, crowded slots."""
+    from pi05._fast_arrays import KeyTable
+
+    rng = np.random.default_rng(0)
+    table = KeyTable(log2=4)
+    keys = np.unique(rng.integers(0, 1 << 20, (3000, 2)).astype(np.uint64), axis=0)
+    keys[:50, 0] = keys[0, 0]  # pairs sharing one half
+    keys = np.unique(keys, axis=0)
+    vals = rng.permutation(keys.shape[0]).astype(np.int64)
+    for part in np.array_split(np.arange(keys.shape[0]), 7):
+        assert (table.get(keys[part, 0], keys[part, 1]) == -1).all()
+        table.put(keys[part, 0], keys[part, 1], vals[part])
+    np.testing.assert_array_equal(table.get(keys[:, 0], keys[:, 1]), vals)
+    assert table.size == keys.shape[0] and (1 << table.log2) >= 2 * table.size
+    other = keys.copy()
+    other[:, 1] += np.uint64(1 << 21)
+    assert (table.get(other[:, 0], other[:, 1]) == -1).all()
