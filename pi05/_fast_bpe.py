@@ -593,9 +593,15 @@ class CachedBpe:
 
     @staticmethod
     def _strings(flat, starts, lens) -> list[str]:
-        t = text(flat[ranges(starts, lens)])
-        ends = np.cumsum(lens)
-        return [t[a:b] for a, b in zip((ends - lens).tolist(), ends.tolist(), strict=True)]
+        codes = flat[ranges(starts, lens)]
+        if codes.size and codes.max() >= 0x10FFFF:  # not FAST codes: slice one string
+            t, ends = text(codes), np.cumsum(lens)
+            return [t[a:b] for a, b in zip((ends - lens).tolist(), ends.tolist(), strict=True)]
+        # One string with U+10FFFF after each piece (FAST codes stay below 2 ** 16), split in C.
+        m = lens.size
+        spaced = np.full(codes.size + m, 0x10FFFF, np.uint32)
+        spaced[np.arange(codes.size) + np.repeat(np.arange(m), lens)] = codes
+        return text(spaced).split("\U0010ffff")[:-1]
 
     def _add(self, flat, starts, lens) -> np.ndarray:
         """Encode new pieces with `tokenizers` and append them to the cache; returns their entries."""
@@ -651,9 +657,11 @@ class CachedBpe:
         in one list per thread. Ids are split back by their byte lengths; any mismatch sends the
         pieces through the whole tokenizer one by one."""
         sym = byte_symbols(codes)
-        t = text(sym)
-        ends = np.cumsum(nbytes)
-        words = [t[a:b] for a, b in zip((ends - nbytes).tolist(), ends.tolist(), strict=True)]
+        # One string with a NUL after each piece (no byte-level symbol is NUL), split in C.
+        m = nbytes.size
+        spaced = np.zeros(sym.size + m, np.uint32)
+        spaced[np.arange(sym.size) + np.repeat(np.arange(m), nbytes)] = sym
+        words = text(spaced).split("\x00")[:-1]
         groups = np.array_split(np.arange(len(words)), min(len(words), self.threads))
         lists = [words[g[0] : g[-1] + 1] for g in groups]
         ids_out, lens_out = [], []
