@@ -8,17 +8,21 @@ tokenizer itself, and reuse its ids. Every id still comes from `tokenizers`; not
 
 How (per block of rows, all steps vectorised over the block):
 0. Split off each row's trailing zero run (three quarters of a smooth chunk's codes) where that is a
-   zero cut: it is looked up by its length alone, so the per-code passes below see only the codes
-   before it. The split is checked like any zero cut; where it fails (15 % of 50 x 32 rows: a long
-   token spans the last nonzero code), both sides' ids are joined and settled on the whole row by
-   the repair of step 2.
+   zero cut: it is looked up by its length alone (unseen lengths are built from the vocabulary's
+   zero-only tokens, pi05/_fast_zeros.py), so the per-code passes below see only the codes before
+   it. The split is checked like any zero cut; where it fails (15 % of 50 x 32 rows: a long token
+   spans the last nonzero code), both sides' ids are joined and settled by the repair of step 2 on
+   a segment of the row (`_settle`: from a word boundary before the split to a checked zero cut).
 1. Cut where the pre-tokenizer must start a new word (word cuts: never checked) and before every
    zero run inside a word (zero cuts: checked). Look each piece up; unseen pieces go to `tokenizers`.
 2. The block is now a flat token sequence. Every checked boundary between two tokens a | b is tested
    with `_compatible(a, b)` (below). Where it fails, the two tokens are replaced by the BPE of their
    joined text (a window, also cached: windows are two or three tokens and recur a lot), grown to
    the nearest boundaries where a cut is allowed, and the window's new edges are checked next round.
-   Rounds end when every checked boundary passes; each round only grows windows, so they end.
+   Rounds end when every checked boundary passes; each round only grows windows, so they end. The
+   first round works on the whole block, later ones (a few boundaries) near them (`_repair_near`).
+   For vocabularies up to 2048 ids, `_compatible` is one lookup in a table of all pairs built with
+   the tokenizer (pi05/_fast_merges.py); `clear()` keeps it, as it depends on the tokenizer alone.
 
 Why the ids are the tokenizer's ids for the whole string:
 - Word cuts: where the GPT-2 regex of the ByteLevel pre-tokenizer must start a new word, i.e. the
