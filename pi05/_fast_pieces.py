@@ -22,6 +22,10 @@ _DIRECT_LEAD_BITS = 6
 _DIRECT_CODE_BITS = 8
 
 
+def _as_array(ids: list[int]) -> np.ndarray:
+    return np.fromiter(ids, np.int64, len(ids))  # a little faster than np.asarray on a list
+
+
 class PieceCache:
     """Cache entries of pieces `flat[s : s + l]` (ids back to back in `_tok`), `tokenizers` for new ones."""
 
@@ -201,7 +205,7 @@ class PieceCache:
         ids_out, lens_out = [], []
         for g, enc in zip(groups, self._raw.encode_batch_fast(lists, is_pretokenized=True), strict=True):
             ids, ln = self._split_back(
-                np.asarray(enc.ids, np.int64),
+                _as_array(enc.ids),
                 nbytes[g],
                 lambda g=g: self._encode_strings(self._strings(flat, starts[g], lens[g])),
             )
