@@ -155,7 +155,7 @@ class MergeRules:
         crosses = np.zeros((n, n), bool)  # [a, b]
         for own, x, rx in by_depth(self._rspine):
             crosses[own] |= g[x] < rx[:, None]
-        return np.where(crosses.reshape(-1), 2, 1).astype(np.int8)
+        return crosses.reshape(-1).view(np.int8) + np.int8(1)  # 1 compatible, 2 crosses
 
     def _build(self, model: dict) -> str | None:
         vocab: dict[str, int] = model.get("vocab", {})
