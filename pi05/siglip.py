@@ -97,7 +97,8 @@ class MultiHeadAttention(eqx.Module):
             proj(self.key, self.key_bias),
             proj(self.value, self.value_bias),
         )
-        return _attend(q, k, v, self.out, self.out_bias)
+        a = _attend(q, k, v)
+        return jnp.einsum("bqnh,nhw->bqw", a, self.out.astype(dt)) + expand_to(self.out_bias.astype(dt), 3)
 
     def fused(self) -> FusedAttention:
         """The inference layout of these weights (`pi05.unstack_layers`); `FusedAttention.unfused` inverts."""
@@ -128,7 +129,9 @@ class FusedAttention(eqx.Module):
         n = self.num_heads
         y = jnp.einsum("bpw,we->bpe", x, self.qkv.astype(dt)) + expand_to(self.qkv_bias.astype(dt), 3)
         q, k, v = (y[..., i * w : (i + 1) * w].reshape(b, p, n, w // n) for i in range(3))
-        return _attend(q, k, v, self.out.reshape(n, w // n, w), self.out_bias)
+        # O as a plain 2-D GEMM on `(n·h, w)`: the 3-D einsum made XLA transpose the weight on every call.
+        a = _attend(q, k, v).reshape(b, p, w)
+        return jnp.einsum("bpe,ew->bpw", a, self.out.astype(dt)) + expand_to(self.out_bias.astype(dt), 3)
 
     def unfused(self) -> MultiHeadAttention:
         w = self.out.shape[1]
@@ -148,14 +151,13 @@ class FusedAttention(eqx.Module):
         )
 
 
-def _attend(q, k, v, out, out_bias) -> Array:
-    """Scaled softmax attention of `[b, p, n, h]` queries, keys, values, then the output projection."""
+def _attend(q, k, v) -> Array:
+    """Scaled softmax attention of `[b, p, n, h]` queries, keys, values (before the output projection)."""
     dt = q.dtype
     q = q * jnp.asarray(q.shape[-1] ** -0.5, dt)
     logits = jnp.einsum("bqnh,bknh->bnqk", q, k, preferred_element_type=jnp.float32)
     probs = jax.nn.softmax(logits, axis=-1).astype(dt)
-    a = jnp.einsum("bnqk,bknh->bqnh", probs, v)
-    return jnp.einsum("bqnh,nhw->bqw", a, out.astype(dt)) + expand_to(out_bias.astype(dt), 3)
+    return jnp.einsum("bnqk,bknh->bqnh", probs, v)
 
 
 class EncoderBlock(eqx.Module):

@@ -226,3 +226,11 @@ def test_audit_parses_and_attributes():
     assert hlo_audit.shape_bytes("bf16[2,3]{1,0}") == 12 and hlo_audit.shape_bytes("(f32[2])") == 0
     with pytest.raises(ValueError, match="ENTRY"):
         hlo_audit.parse("no hlo here")
+
+
+@pytest.mark.parametrize("name", ["sample_actions", "infer"])
+def test_hlo_fused_layout_copies_no_vision_weight(name):
+    """The fused SigLIP's output projection is a 2-D GEMM on its `(n·h, w)` weight: no per-call
+    transpose of it (a 3-D einsum on the reshaped weight made XLA copy every layer's O on each call)."""
+    copies = hlo_audit.weight_copies(hlo(name, "unstacked"))
+    assert [c.weight for c in copies if c.weight.startswith("m.vision.blocks")] == []
