@@ -376,18 +376,21 @@ class Mixture(eqx.Module):
 
         if self.remat != "none":
             run = jax.checkpoint(run, policy=_POLICIES[self.remat])
-        layer_kv = None if cache is None else (cache.k, cache.v)
         if isinstance(self.blocks, tuple):
             # One block per layer, each with its own weight buffers: a straight-line program whose GEMMs
-            # read the parameters in place (the KV cache and the modulations are sliced: activations).
+            # read the parameters in place. The cache it returns is per layer too (each layer's keys in
+            # their own buffer: no stacking, no slicing back); a stacked cache given is sliced per layer.
             outs, ks, vs = list(xs), [], []
             for i, block in enumerate(self.blocks):
-                kv_i = None if layer_kv is None else (layer_kv[0][i], layer_kv[1][i])
+                kv_i = None if cache is None else cache.layer(i)
                 outs, (k_i, v_i) = run(block, outs, kv_i, jax.tree.map(lambda a, i=i: a[i], pre))
                 ks.append(k_i)
                 vs.append(v_i)
-            ks, vs = jnp.stack(ks), jnp.stack(vs)
+            ks, vs = tuple(ks), tuple(vs)
         else:
+            if cache is not None:
+                cache = cache.stacked()
+            layer_kv = None if cache is None else (cache.k, cache.v)
             dynamic, static = eqx.partition(self.blocks, eqx.is_array)
 
             def body(carry, layer):

@@ -27,23 +27,50 @@ AttentionImpl = Literal["xla", "cudnn"]
 
 
 class KVCache(eqx.Module):
-    """Keys (after RoPE) and values of every layer, k, v `[L, B, S, K, H]`; `end`: filled length (append)."""
+    """Keys (after RoPE) and values of every layer; `end`: filled length (append mode).
 
-    k: Float[Array, "l b s k h"]
-    v: Float[Array, "l b s k h"]
+    `k`, `v` are stacked `[L, B, S, K, H]` (a stacked model: the layer scan slices them), or, from an
+    unstacked model (`pi05.unstack_layers`), tuples of per-layer `[B, S, K, H]` buffers: each layer reads
+    and appends to its own buffer in place, where a stacked cache would be stacked after the prefix and
+    sliced again per layer (two copies of the whole cache per call, and per decoded token).
+    """
+
+    k: Float[Array, "l b s k h"] | tuple[Float[Array, "b s k h"], ...]
+    v: Float[Array, "l b s k h"] | tuple[Float[Array, "b s k h"], ...]
     end: Int[Array, ""] | None = None
 
     @property
+    def per_layer(self) -> bool:
+        return isinstance(self.k, tuple)
+
+    @property
     def capacity(self) -> int:
-        return self.k.shape[2]
+        return self.k[0].shape[1] if isinstance(self.k, tuple) else self.k.shape[2]
+
+    def layer(self, i: int) -> tuple[Array, Array]:
+        return self.k[i], self.v[i]
+
+    def stacked(self) -> KVCache:
+        """The same cache with `[L, B, S, K, H]` arrays."""
+        if not isinstance(self.k, tuple):
+            return self
+        return KVCache(jnp.stack(self.k), jnp.stack(self.v), self.end)
 
     def with_capacity(self, capacity: int) -> KVCache:
         """Zero-pad to a fixed-capacity append buffer whose first `S` slots are filled."""
-        filled = self.k.shape[2]
+        filled = self.capacity
         if capacity < filled:
             raise ValueError(f"cache capacity: expected >= {filled} (filled length), got {capacity}")
-        pad = [(0, 0), (0, 0), (0, capacity - filled), (0, 0), (0, 0)]
-        return KVCache(jnp.pad(self.k, pad), jnp.pad(self.v, pad), jnp.asarray(filled, jnp.int32))
+
+        def pad(x):
+            widths = [(0, 0)] * x.ndim
+            widths[-3] = (0, capacity - filled)
+            return jnp.pad(x, widths)
+
+        end = jnp.asarray(filled, jnp.int32)
+        if isinstance(self.k, tuple):
+            return KVCache(tuple(map(pad, self.k)), tuple(map(pad, self.v)), end)
+        return KVCache(pad(self.k), pad(self.v), end)
 
 
 def make_attn_mask(input_mask: Bool[Array, "b s"], ar_mask: Bool[Array, "*b s"]) -> Bool[Array, "b s s"]:

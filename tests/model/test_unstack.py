@@ -63,7 +63,7 @@ def _inputs(model):
 
 FNS = {
     "sample_actions": lambda m, o, n: pi05.sample_actions(m, o, noise=n, num_steps=3),
-    "prefill": lambda m, o, n: prefill(m, o)[1:],
+    "prefill": lambda m, o, n: (prefill(m, o)[1], prefill(m, o)[2].stacked()),
     "infer": lambda m, o, n: pi05.infer(m, o, max_subtask_tokens=SUBTASK, eos_id=-1, noise=n, num_steps=3),
 }
 
@@ -234,3 +234,16 @@ def test_hlo_fused_layout_copies_no_vision_weight(name):
     transpose of it (a 3-D einsum on the reshaped weight made XLA copy every layer's O on each call)."""
     copies = hlo_audit.weight_copies(hlo(name, "unstacked"))
     assert [c.weight for c in copies if c.weight.startswith("m.vision.blocks")] == []
+
+
+def test_unstacked_cache_is_per_layer():
+    """An unstacked model's prefill returns one buffer per layer (no stack of the whole cache after the
+    prefix, no slice of it per layer and per decoded token), with the stacked model's values."""
+    stacked, unstacked = models()
+    obs, _ = _inputs(stacked)
+    a, b = prefill(stacked, obs)[2], prefill(unstacked, obs)[2]
+    assert not a.per_layer and b.per_layer and len(b.k) == stacked.llm.depth
+    assert b.capacity == a.capacity
+    np.testing.assert_allclose(np.asarray(b.stacked().k), np.asarray(a.k), rtol=1e-5, atol=1e-5)
+    padded = b.with_capacity(a.capacity + 3)
+    assert padded.per_layer and padded.capacity == a.capacity + 3 and int(padded.end) == a.capacity
