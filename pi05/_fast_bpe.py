@@ -190,10 +190,14 @@ class CachedBpe(PieceCache):
             check[row0 + 1] = False
             run = self.min_zero_run
             if run > 1:  # only before runs of at least `run` zeros (within the row)
-                zsum = exclusive_cumsum(is_zero)
-                long = np.zeros(f.size, bool)
-                long[: f.size - run + 1] = (zsum[run:] - zsum[:-run]) == run
-                check &= long
+                if run == 2:  # the usual rule: one AND with the next code's test
+                    check[:-1] &= is_zero[1:]
+                    check[-1] = False
+                else:
+                    zsum = exclusive_cumsum(is_zero)
+                    long = np.zeros(f.size, bool)
+                    long[: f.size - run + 1] = (zsum[run:] - zsum[:-run]) == run
+                    check &= long
                 row_len = np.diff(rs)
                 k = np.minimum(run - 1, row_len)
                 check[ranges(rs[1:] - k, k)] = False
@@ -220,7 +224,9 @@ class CachedBpe(PieceCache):
 
     # ---- encode ---------------------------------------------------------------------------------
 
-    def encode(self, v: np.ndarray) -> list[list[int]]:
+    def encode(self, v: np.ndarray, *, ends: np.ndarray | None = None) -> list[list[int]]:
+        """`ends`: one past each row's last code that is not the zero (0 if none), when the caller
+        has it (the encoder finds it while the codes are in cache); found here otherwise."""
         b, n = v.shape
         if self.reason is not None or n < 2:
             return self._encode_strings([text(r) for r in v])
@@ -228,7 +234,7 @@ class CachedBpe(PieceCache):
         with self._lock:
             if self.num_entries > _MAX_ENTRIES:
                 self._clear()
-            q = self._tail_starts(v)
+            q = self._tail_starts(v, ends)
             # Blocks of rows of about _BLOCK_CODES codes before the tails keep the temporaries in
             # cache and out of fresh pages.
             bounds = np.searchsorted(np.cumsum(q), np.arange(1, q.sum() // _BLOCK_CODES + 1) * _BLOCK_CODES)
@@ -238,7 +244,7 @@ class CachedBpe(PieceCache):
                 out += self._encode_block(v, np.arange(s, e), q[s:e])
             return out
 
-    def _tail_starts(self, v: np.ndarray) -> np.ndarray:
+    def _tail_starts(self, v: np.ndarray, ends: np.ndarray | None = None) -> np.ndarray:
         """Where each row's trailing zero run is split off (n: it is not). Most of a smooth chunk's
         codes are that run; it is looked up by its length alone, so the per-code passes below only
         see the codes before it. The split is a zero cut (two codes of the zero's class before it)."""
@@ -247,12 +253,12 @@ class CachedBpe(PieceCache):
         zc = self._zero_class()
         if not zc or n < 3:
             return q
-        # The last nonzero of each row: the first of the reversed row (argmax stops at it).
-        rev = v[:, ::-1] != self.zero
-        k = rev.argmax(axis=1)
-        s = n - k  # one past the last nonzero
-        rows = np.flatnonzero(rev[np.arange(b), k] & (s >= 2) & (s < n))
-        s = s[rows]
+        if ends is None:  # the last nonzero of each row: the first of the reversed row
+            rev = v[:, ::-1] != self.zero
+            k = rev.argmax(axis=1)
+            ends = np.where(rev[np.arange(b), k], n - k, 0)
+        rows = np.flatnonzero((ends >= 2) & (ends < n))
+        s = ends[rows]  # one past the last nonzero
         c5, _ = self._class_tables()
         base = rows * n + s
         flat = v.reshape(-1)

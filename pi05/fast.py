@@ -24,6 +24,7 @@ Axis letters: B batch, T time steps, D action dimensions, K DCT coefficients (K 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import itertools
@@ -226,9 +227,9 @@ class FastTokenizer:
             )
             self._nearest = np.where(cps < idx[0], idx[0], self._nearest)
 
-    def _bpe_encode(self, v: np.ndarray) -> list[list[int]]:
+    def _bpe_encode(self, v: np.ndarray, ends: np.ndarray | None = None) -> list[list[int]]:
         if self.bpe_cache is not None:
-            return self.bpe_cache.encode(v)
+            return self.bpe_cache.encode(v, ends=ends)
         n = v.shape[1]
         # One UTF-32 decode for the whole batch, then fixed-width slices: every value is one character.
         text = np.ascontiguousarray(v, dtype="<u4").tobytes().decode("utf-32-le")
@@ -242,38 +243,66 @@ class FastTokenizer:
         """Rounded, scaled DCT coefficients (before the `min_token` shift), float64 throughout."""
         return self._rounded(chunks).astype(np.int64)
 
-    def _rounded(self, chunks: Float[np.ndarray, "B T D"]) -> np.ndarray:
+    def _rounded(self, chunks: Float[np.ndarray, "B T D"], check: bool = True) -> np.ndarray:
+        """`check=False`: the caller checks the result instead (NaN / inf in a chunk reach its DC
+        coefficients, whose DCT weights are all positive)."""
         x = np.asarray(chunks, dtype=np.float64)
         if x.ndim != 3:
             raise ValueError(f"chunks must have shape [B, T, D], got shape {x.shape}")
-        if not np.isfinite(x).all():
+        if check and not np.isfinite(x).all():
             raise FastEncodeError("chunks contain NaN or inf")
-        coeff = np.matmul(dct_matrix(x.shape[1]), x)
-        coeff *= self.scale
+        with np.errstate(invalid="ignore", over="ignore") if not check else contextlib.nullcontext():
+            coeff = np.matmul(dct_matrix(x.shape[1]), x)
+            coeff *= self.scale
         return np.rint(coeff, out=coeff)
 
     def representable_mask(self, chunks: Float[np.ndarray, "B T D"]) -> Bool[np.ndarray, " B"]:
         """Which chunks encode exactly (every shifted coefficient has a vocabulary symbol)."""
-        return self._representable(self._shifted(chunks)).all(axis=1)
+        v, lo, hi, _ = self._shifted(chunks)
+        return self._representable(v, lo, hi).all(axis=1)
 
-    def _shifted(self, chunks: Float[np.ndarray, "B T D"]) -> np.ndarray:
+    def _shifted(self, chunks: Float[np.ndarray, "B T D"]) -> tuple[np.ndarray, int, int, np.ndarray]:
+        """(shifted codes [B, T * D] int32, their min and max, one past each row's last code that is
+        not the zero coefficient's (0 if none)). One pass of blocks of rows, each in cache: the
+        DCT, rounding, shift, range and the last nonzero are computed while a block is there."""
         # int32 halves the memory traffic; values beyond any code point are clipped first, so they
-        # stay unrepresentable instead of wrapping around. Blocks of rows keep temporaries small.
+        # stay unrepresentable instead of wrapping around.
         x = np.asarray(chunks)
         if x.ndim != 3:
             raise ValueError(f"chunks must have shape [B, T, D], got shape {x.shape}")
         b, t, d = x.shape
-        out = np.empty((b, t * d), np.int32)
-        step = max(1, _BLOCK_CODES // max(t * d, 1))
+        n = t * d
+        out = np.empty((b, n), np.int32)
+        ends = np.zeros(b, np.int64)
+        lo, hi = 0, 0
+        step = max(1, _BLOCK_CODES // max(n, 1))
+        zero = -self.min_token
+        # Position + 1 of each code, to find each row's last nonzero by one max.
+        pos = np.arange(1, n + 1, dtype=np.int16 if n < (1 << 15) else np.int32)
         for s in range(0, b, step):
-            r = self._rounded(x[s : s + step])
+            r = self._rounded(x[s : s + step], check=False).reshape(-1, n)
+            if not r.size:
+                continue
             r -= self.min_token
-            np.clip(r, -1, 2 * _MAX_CODEPOINT, out=r)
-            out[s : s + step] = r.reshape(-1, t * d)
-        return out
+            r_lo, r_hi = float(r.min()), float(r.max())  # NaN if any code is
+            if not (np.isfinite(r_lo) and np.isfinite(r_hi)):
+                if not np.isfinite(x[s : s + step]).all():
+                    raise FastEncodeError("chunks contain NaN or inf")
+                np.nan_to_num(r, copy=False, nan=-1.0)  # finite input overflowed: unrepresentable
+                r_lo, r_hi = float(r.min()), float(r.max())
+            if r_lo < -1 or r_hi > 2 * _MAX_CODEPOINT:
+                np.clip(r, -1, 2 * _MAX_CODEPOINT, out=r)
+                r_lo, r_hi = max(r_lo, -1.0), min(r_hi, 2.0 * _MAX_CODEPOINT)
+            blk = out[s : s + step]
+            blk[...] = r
+            lo, hi = (int(r_lo), int(r_hi)) if s == 0 else (min(lo, int(r_lo)), max(hi, int(r_hi)))
+            ends[s : s + step] = ((blk != zero) * pos).max(axis=1)
+        return out, lo, hi, ends
 
-    def _representable(self, v: np.ndarray) -> np.ndarray:
-        lo, hi = (int(v.min()), int(v.max())) if v.size else (0, 0)
+    def _representable(self, v: np.ndarray, lo: int | None = None, hi: int | None = None) -> np.ndarray:
+        """Which codes of `v` have vocabulary symbols; `lo` / `hi`: v's min and max, when known."""
+        if lo is None or hi is None:
+            lo, hi = (int(v.min()), int(v.max())) if v.size else (0, 0)
         if lo >= 0 and hi < _MAX_CODEPOINT:
             # The usual case, without a gather per coefficient: no value hits one of the few holes.
             holes = np.flatnonzero(~self.representable[lo : hi + 1])
@@ -296,8 +325,8 @@ class FastTokenizer:
                 "clip" replaces each unrepresentable coefficient by the nearest representable one
                 (check `representable_mask` first if you need to know which chunks changed).
         """
-        v = self._shifted(chunks)
-        ok = self._representable(v)
+        v, lo, hi, ends = self._shifted(chunks)
+        ok = self._representable(v, lo, hi)
         if not ok.all():
             if on_unrepresentable == "raise":
                 bad = np.flatnonzero(~ok.all(axis=1))
@@ -310,10 +339,10 @@ class FastTokenizer:
                 )
             if on_unrepresentable != "clip":
                 raise ValueError(f"on_unrepresentable must be 'raise' or 'clip', got {on_unrepresentable!r}")
-            v = self._nearest[np.clip(v, 0, _MAX_CODEPOINT - 1)]
+            v, ends = self._nearest[np.clip(v, 0, _MAX_CODEPOINT - 1)], None
         if v.size == 0:
             return [[] for _ in range(v.shape[0])]
-        return self._bpe_encode(v)
+        return self._bpe_encode(v, ends)
 
     # ---- decode -------------------------------------------------------------------------------------
 

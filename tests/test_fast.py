@@ -593,3 +593,72 @@ def test_key_table_put_get_and_growth():
     other = keys.copy()
     other[:, 1] += np.uint64(1 << 21)
     assert (table.get(other[:, 0], other[:, 1]) == -1).all()
+
+
+def test_shifted_codes_range_and_row_ends(long_fitted, monkeypatch):
+    """The encoder's one pass over blocks of rows gives the shifted codes, their min / max and each
+    row's end of nonzero codes; the cache's tail split from those ends equals its own search. Blocks
+    of 3 rows, so that rows of every kind (all zeros too) fall in several blocks."""
+    tok = long_fitted
+    monkeypatch.setattr(fast, "_BLOCK_CODES", 3 * 160)
+    x = smooth_chunks(np.random.default_rng(11), 40, 40, 4)
+    x = x[tok.representable_mask(x)]
+    x[3] = 0.0  # a row of zeros only: no nonzero code, end 0
+    v, lo, hi, ends = tok._shifted(x)
+    want = (tok.quantize(x) - tok.min_token).reshape(len(x), -1)
+    np.testing.assert_array_equal(v, want)
+    assert (lo, hi) == (want.min(), want.max())
+    nz = want != -tok.min_token
+    want_ends = np.where(nz.any(axis=1), want.shape[1] - nz[:, ::-1].argmax(axis=1), 0)
+    np.testing.assert_array_equal(ends, want_ends)
+    assert ends[3] == 0
+    cache = tok.bpe_cache
+    assert cache is not None
+    np.testing.assert_array_equal(cache._tail_starts(v, ends), cache._tail_starts(v))
+
+
+@pytest.mark.parametrize("where", ["nan", "inf", "both_infs", "late_block"])
+def test_non_finite_chunks_raise(long_fitted, monkeypatch, where):
+    """NaN / inf are found from the DC coefficients (all weights positive), in any block, also where
+    +inf and -inf meet in one column; a finite value that overflows is unrepresentable instead."""
+    tok = long_fitted
+    monkeypatch.setattr(fast, "_BLOCK_CODES", 4 * 160)
+    x = smooth_chunks(np.random.default_rng(12), 30, 40, 4)
+    x = x[tok.representable_mask(x)]
+    row = len(x) - 1 if where == "late_block" else 1
+    x[row, 5, 2] = np.inf if where == "inf" else np.nan
+    if where == "both_infs":
+        x[row, 5, 2], x[row, 9, 2] = np.inf, -np.inf
+    with pytest.raises(fast.FastEncodeError, match="NaN or inf"):
+        tok.encode(x)
+    y = smooth_chunks(np.random.default_rng(12), 30, 40, 4)
+    y = y[tok.representable_mask(y)]
+    y[1, 5, 2] = y[1, 6, 2] = 1e308
+    with (
+        np.errstate(over="ignore", invalid="ignore"),
+        pytest.raises(fast.FastEncodeError, match="cannot represent"),
+    ):
+        tok.encode(y)
+
+
+def test_zero_cut_rule_for_runs_of_two(long_fitted, monkeypatch):
+    """Zero cuts go before runs of at least `min_zero_run` zeros within a row; the rule for 2 (one
+    AND) must equal the general one (a window sum of zeros), and both must give the tokenizer's ids."""
+    tok = long_fitted
+    cache = tok.bpe_cache
+    assert cache is not None
+    x = smooth_chunks(np.random.default_rng(13), 60, 40, 4)
+    codes = (tok.quantize(x[tok.representable_mask(x)]) - tok.min_token).reshape(-1, 160).astype(np.int32)
+    flat, rs = codes.reshape(-1), np.arange(0, codes.size + 1, 160)
+    _, check2, _, _ = cache._cuts(flat, rs)
+    zero = flat == cache.zero
+    nxt = np.append(zero[1:], False)
+    nxt[rs[1:] - 1] = False  # the run must lie within the row
+    monkeypatch.setattr(cache, "min_zero_run", 1)
+    _, check1, _, _ = cache._cuts(flat, rs)
+    np.testing.assert_array_equal(check2, check1 & nxt)
+    assert check2.sum() > 0 and (check1 & ~nxt).sum() > 0
+    monkeypatch.setattr(cache, "min_zero_run", 2)
+    want = _plain_ids(tok, codes)
+    cache.clear()
+    assert cache.encode(codes) == want
