@@ -20,6 +20,8 @@ _LEAD_BITS = 16
 # The direct table of short pieces: lead < 2 ** 6, rest of <= 2 codes of <= 8 bits (4 MiB at 7 bits).
 _DIRECT_LEAD_BITS = 6
 _DIRECT_CODE_BITS = 8
+# String keys of pieces ending in at least this many zeros hold the zeros' count, not the zeros.
+_KEY_TRAIL = 32
 
 
 def _as_array(ids: list[int]) -> np.ndarray:
@@ -74,12 +76,14 @@ class PieceCache:
         todo = np.flatnonzero(entry < 0)
         if not todo.size:
             return entry
-        self._lookup_packed(flat, starts, lens, lead, rest_start, rest_len, entry, todo, bits)
+        self._lookup_packed(flat, nonzero, starts, lens, lead, rest_start, rest_len, entry, todo, bits)
         if short is not None and direct is not None:
             self._direct[direct] = entry[short]
         return entry
 
-    def _lookup_packed(self, flat, starts, lens, lead, rest_start, rest_len, entry, todo, bits) -> None:
+    def _lookup_packed(
+        self, flat, nonzero, starts, lens, lead, rest_start, rest_len, entry, todo, bits
+    ) -> None:
         """Fill `entry[todo]` through the hash table (packable pieces) or the string dict."""
         starts, lens, lead = starts[todo], lens[todo], lead[todo]
         rest_start, rest_len = rest_start[todo], rest_len[todo]
@@ -112,11 +116,14 @@ class PieceCache:
                 sub[miss] = new[inv]
         strs = np.flatnonzero(~packable)
         if strs.size:
-            sub[strs] = self._lookup_strings(flat, starts[strs], lens[strs])
+            sub[strs] = self._lookup_strings(flat, nonzero, starts[strs], lens[strs])
         entry[todo] = sub
 
-    def _lookup_strings(self, flat, starts, lens) -> np.ndarray:
-        strings = self._strings(flat, starts, lens)
+    def _lookup_strings(self, flat, nonzero, starts, lens) -> np.ndarray:
+        """Entries of pieces too long to pack, keyed by their text; a piece ending in a long zero run
+        (the windows of settled tail splits: a few codes and a thousand zeros) by the text before
+        the run, a marker (U+10FFFE, never a FAST code) and the run's length, so the key is short."""
+        strings = self._key_strings(flat, nonzero, starts, lens)
         out = np.array([self._str_entry.get(s, -1) for s in strings], np.int64)
         miss = np.flatnonzero(out < 0)
         if miss.size:
@@ -128,6 +135,29 @@ class PieceCache:
                 self._str_entry[st] = e
             out[miss] = [self._str_entry[strings[i]] for i in miss.tolist()]
         return out
+
+    def _key_strings(self, flat, nonzero, starts, lens) -> list[str]:
+        """Keys of pieces for the string dict: the text, or, for a piece ending in at least
+        `_KEY_TRAIL` zeros, the text before them + U+10FFFE + chr(their count)."""
+        if self.max_code >= 0x10FFFE or not lens.size or not nonzero.size:
+            return self._strings(flat, starts, lens)
+        at = np.searchsorted(nonzero, starts + lens) - 1  # each piece's last nonzero, if any
+        last = nonzero[np.maximum(at, 0)]
+        trail = np.where((at >= 0) & (last >= starts), starts + lens - 1 - last, lens)
+        marked = (trail >= _KEY_TRAIL) & (trail < 0xD800)  # chr(trail) is one code, no surrogate
+        if not marked.any():
+            return self._strings(flat, starts, lens)
+        body = np.where(marked, lens - trail, lens)
+        codes = flat[ranges(starts, body)]
+        if codes.size and codes.max() >= 0x10FFFE:
+            return self._strings(flat, starts, lens)
+        off = exclusive_cumsum(body + 2 * marked + 1)  # + 1: the U+10FFFF after each key
+        spaced = np.full(int(off[-1]), 0x10FFFF, np.uint32)
+        spaced[ranges(off[:-1], body)] = codes
+        k = np.flatnonzero(marked)
+        spaced[off[k] + body[k]] = 0x10FFFE
+        spaced[off[k] + body[k] + 1] = trail[k]
+        return text(spaced).split("\U0010ffff")[:-1]
 
     @staticmethod
     def _strings(flat, starts, lens) -> list[str]:

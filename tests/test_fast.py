@@ -662,3 +662,33 @@ def test_zero_cut_rule_for_runs_of_two(long_fitted, monkeypatch):
     want = _plain_ids(tok, codes)
     cache.clear()
     assert cache.encode(codes) == want
+
+
+def test_long_pieces_ending_in_zero_runs_keyed_by_run_length(long_fitted):
+    """Pieces too long to pack that end in a long zero run (settled tail splits' windows) are keyed
+    by the text before the run and the run's length: pieces with the same head and other run lengths,
+    or all zeros, must get their own entries, each the tokenizer's ids, cold and warm."""
+    from pi05 import _fast_pieces
+
+    tok = long_fitted
+    cache = tok.bpe_cache
+    assert cache is not None
+    z = cache.zero
+    heads = [[z + 1] * 20, [z + 1, z - 1, z + 2] * 6, []]
+    pieces = [h + [z] * k for h in heads for k in (_fast_pieces._KEY_TRAIL - 1, 40, 41, 300)]
+    pieces += [[z] * 5 + h + [z] * 64 for h in heads[:2]]  # a lead too
+    flat = np.array([c for p in pieces for c in p], np.int32)
+    lens = np.array([len(p) for p in pieces], np.int64)
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    nonzero = np.append(np.flatnonzero(flat != z), flat.size)
+    keys = cache._key_strings(flat, nonzero, starts, lens)
+    assert len(set(keys)) == len(pieces)
+    assert sum("\U0010fffe" in k for k in keys) == len(pieces) - len(heads)
+    want = _plain_ids(tok, pieces)
+    for _ in range(2):  # cold, then from the dict
+        entry = cache._lookup_strings(flat, nonzero, starts, lens)
+        got = [
+            cache._tok.a[cache._e_off.a[e] : cache._e_off.a[e] + cache._e_len.a[e]].tolist() for e in entry
+        ]
+        assert got == want
+    cache.clear()
