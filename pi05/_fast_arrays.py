@@ -133,16 +133,18 @@ class Grow:
 
 def ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
     """Concatenation of `arange(s, s + n)` for each (s, n), without a Python loop: a cumulative sum of
-    ones with a jump at each range's first element (faster than repeat + arange on millions)."""
-    keep = lens > 0
-    starts, lens = np.asarray(starts, np.int64)[keep], np.asarray(lens, np.int64)[keep]
-    total = int(lens.sum())
-    if total == 0:
+    ones with a jump at each range's first element (faster than repeat + arange on millions). Empty
+    ranges are dropped first, only where there are any (usually none: two passes saved)."""
+    starts, lens = np.asarray(starts, np.int64), np.asarray(lens, np.int64)
+    if lens.size and lens.min() <= 0:
+        keep = lens > 0
+        starts, lens = starts[keep], lens[keep]
+    if not lens.size:
         return np.zeros(0, np.int64)
-    step = np.ones(total, np.int64)
-    first = np.cumsum(lens) - lens
+    ends = np.cumsum(lens)
+    step = np.ones(int(ends[-1]), np.int64)
     step[0] = starts[0]
-    step[first[1:]] = starts[1:] - (starts[:-1] + lens[:-1] - 1)
+    step[ends[:-1]] = starts[1:] - (starts[:-1] + lens[:-1] - 1)
     return np.cumsum(step, out=step)
 
 

@@ -692,3 +692,15 @@ def test_long_pieces_ending_in_zero_runs_keyed_by_run_length(long_fitted):
         ]
         assert got == want
     cache.clear()
+
+
+def test_ranges_is_concatenated_aranges():
+    """`ranges` (every index gather of the cache): with and without empty ranges, all empty, none."""
+    from pi05._fast_arrays import ranges
+
+    rng = np.random.default_rng(3)
+    starts = rng.integers(0, 1000, 500)
+    for lens in (rng.integers(1, 9, 500), rng.integers(0, 4, 500), np.zeros(500, np.int64)):
+        want = np.concatenate([np.arange(s, s + n) for s, n in zip(starts, lens, strict=True)])
+        np.testing.assert_array_equal(ranges(starts, lens), want.astype(np.int64))
+    assert ranges(np.zeros(0, np.int64), np.zeros(0, np.int64)).size == 0
