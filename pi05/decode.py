@@ -27,6 +27,7 @@ from pi05.vla import (
     Observation,
     _streams,
     cached_velocity,
+    flow_field,
     flow_modulations,
     initial_noise,
     prefill,
@@ -121,6 +122,12 @@ def subtask_velocity(
     """Decode the subtask, then return `(generated, velocity)`: the expert's velocity field over the
     decoding cache, seeing what it sees in training (the expert-visible prompt and the decoded subtask).
     The flow integration is the caller's (`infer`: Euler; `pi05.rtc.infer`: guided)."""
+    gen, visible = _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key)
+    return gen, cached_velocity(model, obs, gen.cache, visible, gen.next_position)
+
+
+def _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key) -> tuple[Generated, Array]:
+    """The decoded subtask and which cache slots the expert sees (the expert-visible prompt, the subtask)."""
     gen = generate(
         model, obs, max_new_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=key
     )
@@ -131,7 +138,7 @@ def subtask_velocity(
     visible = jnp.concatenate(
         [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
     )
-    return gen, cached_velocity(model, obs, gen.cache, visible, gen.next_position)
+    return gen, visible
 
 
 def infer(
@@ -150,9 +157,8 @@ def infer(
     b = obs.batch_size
     kgen, knoise = (None, None) if key is None else jr.split(key)
     noise = initial_noise(model, b, knoise, noise, "infer")
-    gen, velocity = subtask_velocity(
-        model, obs, max_subtask_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=kgen
-    )
+    gen, visible = _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, kgen)
+    velocity, state = flow_field(model, obs, gen.cache, visible, gen.next_position)
     mods = flow_modulations(model, b, num_steps)
-    actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)
+    actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods, state=state)
     return Inferred(gen.tokens, gen.lengths, actions)

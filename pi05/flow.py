@@ -41,26 +41,35 @@ def euler_times(num_steps: int) -> Float[Array, " n"]:
 
 
 def integrate(
-    velocity: Callable[..., Float[Array, "b h a"]],
+    velocity: Callable[..., Any],
     noise: Float[Array, "b h a"],
     num_steps: int,
     unroll: bool = False,
     per_step: Any = None,
+    state: Any = None,
 ) -> Float[Array, "b h a"]:
     """Euler from x = noise at t = 1 to t = 0: x += dt · v(x, t).
 
     `per_step`, a pytree with a leading axis of `num_steps`, is sliced per step and passed as a third
     argument, `v(x, t, per_step[i])` (values that depend only on the step, computed ahead).
+    `state`, when given, is carried from step to step: `v(x, t, per_step[i], state) -> (v, state)` (a
+    buffer the velocity field updates in place, such as the expert's slots of a KV cache).
     """
     if num_steps < 1:
         raise ValueError(f"num_steps: expected >= 1, got {num_steps}")
     dt = jnp.asarray(-1.0 / num_steps, noise.dtype)
 
-    def step(x, inputs):
+    def step(carry, inputs):
+        x, s = carry
         t, extra = inputs
-        v = velocity(x, t) if per_step is None else velocity(x, t, extra)
-        return x + dt * v.astype(x.dtype), None
+        if state is not None:
+            v, s = velocity(x, t, extra, s)
+        elif per_step is None:
+            v = velocity(x, t)
+        else:
+            v = velocity(x, t, extra)
+        return (x + dt * v.astype(x.dtype), s), None
 
     xs = (euler_times(num_steps), per_step)
-    x, _ = jax.lax.scan(step, noise, xs, unroll=num_steps if unroll else 1)
+    (x, _), _ = jax.lax.scan(step, (noise, state), xs, unroll=num_steps if unroll else 1)
     return x

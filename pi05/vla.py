@@ -24,6 +24,7 @@ V vocabulary, N new tokens.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Literal
 
 import equinox as eqx
@@ -364,13 +365,18 @@ def expert_velocity(
     `modulation`: the expert's norm modulations for this `time`, computed ahead (`flow_modulations`);
     the same values as from `time`, without re-reading the modulation weights.
     """
+    return _expert_step(model, obs, cache, visible, start, x_t, time, modulation)[0]
+
+
+def _expert_step(model, obs, cache, visible, start, x_t, time, modulation):
+    """`expert_velocity` and the cache the mixture returns (the filled buffer when `cache` appends)."""
     head = _require_expert(model)
     suffix = embed_suffix(model, obs, x_t, time)
     mask, _ = _suffix_attention(visible, suffix)
     positions = start[:, None] + jnp.arange(suffix.tokens.shape[1], dtype=jnp.int32)[None, :]
     cond = suffix.cond if modulation is None else modulation
-    outs, _ = model.llm(_streams(model, None, suffix.tokens), positions, mask, [None, cond], cache=cache)
-    return head.velocity(present(outs[1]), model.config.action_horizon).astype(jnp.float32)
+    outs, new = model.llm(_streams(model, None, suffix.tokens), positions, mask, [None, cond], cache=cache)
+    return head.velocity(present(outs[1]), model.config.action_horizon).astype(jnp.float32), new
 
 
 def prefill(model: VLA, obs: Observation, prefix: Prefix | None = None) -> tuple[Prefix, Array, KVCache]:
@@ -508,6 +514,32 @@ def cached_velocity(
     return velocity
 
 
+def flow_field(
+    model: VLA, obs: Observation, cache: KVCache, visible: Bool[Array, "b s"], start: Int[Array, " b"]
+) -> tuple[Callable, KVCache | None]:
+    """The Euler loop's velocity field and the state it carries (`flow.integrate`'s `state`).
+
+    A stacked cache: `cached_velocity` (the expert's keys joined to the prefix's for each step), no
+    state. A per-layer cache (an unstacked model): each layer's buffer gets room for the expert's tokens
+    after the prefix, and every step writes its keys there in place and attends over the buffer, instead
+    of concatenating a copy of the layer's whole cache per layer and step. The slots are rewritten before
+    they are read, so the values are the same.
+    """
+    if not cache.per_layer:
+        return cached_velocity(model, obs, cache, visible, start), None
+    cfg = model.config
+    t = cfg.head.suffix_len(cfg.action_horizon)  # type: ignore[union-attr]
+    p = cache.capacity
+    buffer = cache.with_capacity(p + t)
+    b = obs.batch_size
+
+    def velocity(x, time, modulation, buf: KVCache):
+        v, new = _expert_step(model, obs, buf, visible, start, x, jnp.broadcast_to(time, (b,)), modulation)
+        return v, KVCache(new.k, new.v, buf.end)  # the expert's slots start at the prefix's end again
+
+    return velocity, buffer
+
+
 def flow_modulations(model: VLA, batch: int, num_steps: int) -> StreamModulation | None:
     """The expert's adaRMS modulations at every Euler time, stacked on a leading step axis (None for π0).
 
@@ -542,6 +574,6 @@ def sample_actions(
     b = obs.batch_size
     noise = initial_noise(model, b, key, noise, "sample_actions")
     prefix, _, cache = prefill(model, obs)
-    velocity = cached_velocity(model, obs, cache, prefix.expert_mask, prefix.expert_start)
+    velocity, state = flow_field(model, obs, cache, prefix.expert_mask, prefix.expert_start)
     mods = flow_modulations(model, b, num_steps)
-    return flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods)
+    return flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods, state=state)
