@@ -74,6 +74,42 @@ def test_precomputed_modulations_equal_per_step_conditioning():
     np.testing.assert_allclose(ahead, direct, rtol=1e-4, atol=1e-5)  # f32 matmul grouping differs
 
 
+@pytest.mark.parametrize("name", ["pi05-dummy", "pi0-dummy"])
+def test_in_place_flow_buffer_equals_read_only_cache(name):
+    """An unstacked model's flow steps write the expert's keys into a buffer after the prefix
+    (`vla.flow_field`); the actions must equal the read-only path's (the prefix cache stacked, keys
+    joined per step), in a scanned and an unrolled loop."""
+    from pi05.vla import cached_velocity, flow_field, flow_modulations
+
+    m = jax.tree.map(lambda x: x + 0.05 if eqx.is_inexact_array(x) else x, small(name))
+    u = pi05.unstack_layers(m)
+    obs = observation(m)
+    b = obs.batch_size
+    noise = jr.normal(jr.key(9), (b, m.config.action_horizon, m.config.action_dim))
+    prefix, _, cache = prefill(u, obs)
+    assert cache.per_layer
+    mods = flow_modulations(u, b, 4)
+    velocity, state = flow_field(u, obs, cache, prefix.expert_mask, prefix.expert_start)
+    assert state is not None and state.capacity == cache.capacity + (
+        m.config.action_horizon + (name == "pi0-dummy")
+    )
+    read_only = cached_velocity(u, obs, cache.stacked(), prefix.expert_mask, prefix.expert_start)
+    want = flow.integrate(read_only, noise, 4, per_step=mods)
+    assert np.abs(np.asarray(want)).max() > 0.1
+    for unroll in (False, True):
+        got = flow.integrate(velocity, noise, 4, unroll=unroll, per_step=mods, state=state)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_integrate_threads_state():
+    def velocity(x, t, extra, s):
+        return jnp.zeros_like(x) + s, s + 1.0
+
+    x = flow.integrate(velocity, jnp.zeros((1, 2, 1)), 4, state=jnp.float32(1.0))
+    # x = -(1 + 2 + 3 + 4) / 4: the state grows by one per step and each step adds -state / 4.
+    np.testing.assert_allclose(x, -2.5)
+
+
 def test_knowledge_insulation_stops_flow_gradient_into_backbone():
     m = small()
     obs, a = with_targets(observation(m)), actions(m)
