@@ -155,7 +155,7 @@ def main():
             )
         )
         kv = jax.eval_shape(lambda m, o: prefill(m, o)[2], model, obs)
-        kv_bytes = 2 * kv.k.size * kv.k.dtype.itemsize
+        kv_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves((kv.k, kv.v)))  # any layout
         floor_ms = (
             prefix_flops / (ceil["matmul_bf16_tflops"] * 1e12) * 1e3
             + 10 * (expert_bytes + kv_bytes) / (ceil["copy_tb_s"] * 1e12) * 1e3
