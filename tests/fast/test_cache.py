@@ -6,21 +6,12 @@ import json
 import numpy as np
 import pytest
 import tokenizers
-from fast_helpers import ORACLE, fit_small, load_oracle, needs_oracle, smooth_chunks
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pi05 import fast
 
-
-@pytest.fixture(scope="module")
-def oracle():
-    return load_oracle()
-
-
-@pytest.fixture(scope="module")
-def fitted():
-    return fit_small()
+from .helpers import ORACLE, needs_oracle, smooth_chunks
 
 
 def _plain_ids(tok, codes):

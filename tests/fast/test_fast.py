@@ -7,21 +7,12 @@ import numpy as np
 import pytest
 import scipy.fft
 import tokenizers
-from fast_helpers import fit_small, load_oracle, needs_oracle, ref_decode, ref_encode, smooth_chunks
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from pi05 import fast
 
-
-@pytest.fixture(scope="module")
-def oracle():
-    return load_oracle()
-
-
-@pytest.fixture(scope="module")
-def fitted():
-    return fit_small()
+from .helpers import needs_oracle, ref_decode, ref_encode, smooth_chunks
 
 
 def test_dct_matrix_is_orthonormal_dct2():

@@ -8,10 +8,10 @@ import scipy.fft
 
 from pi05 import fast
 
-_REPO = Path(__file__).resolve().parents[1]
+_REPO = Path(__file__).resolve().parents[2]
 _CANDIDATES = [
     _REPO / "tests" / "data" / "fast_oracle",
-    Path(__file__).resolve().parents[2] / "shared" / "oracle" / "fast",
+    Path(__file__).resolve().parents[3] / "shared" / "oracle" / "fast",
 ]
 ORACLE = next((p for p in _CANDIDATES if (p / "fast_cases.npz").is_file()), None)
 needs_oracle = pytest.mark.skipif(ORACLE is None, reason=f"FAST oracle not found in {_CANDIDATES}")
