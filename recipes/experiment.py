@@ -76,6 +76,10 @@ class Preset:
     # scenes/s on 2 CPU cores against ~1 demo opening/s, so this is the cheap way to show the
     # backbone the thousands of scenes that grounding a named item needs (scripts/probe_vision.py).
     wd_scenes: dict[str, int] = dataclasses.field(default_factory=dict)
+    # Tasks whose pick subtasks (and WD "where is ...?" items) name the item's counter slot ("pick up
+    # the red cup back left", `TaskConfig.subtask_where`): the high level then grounds the named item
+    # as text, trained by cross-entropy on HL and WD, and the low level goes to a named place.
+    subtask_where: tuple[str, ...] = ()
     opening_steps: int = 30
     opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
@@ -110,6 +114,13 @@ class Preset:
                 f"Preset.image_size: expected a multiple of model.patch_size={self.model.patch_size}, "
                 f"got {self.image_size}"
             )
+        kinds = dict(self.tasks)
+        bad_where = sorted(t for t in self.subtask_where if kinds.get(t) not in ("ME", "CE"))
+        if bad_where:
+            raise ValueError(
+                f"Preset.subtask_where: expected static-arm (ME / CE) tasks of Preset.tasks, whose items sit "
+                f"in the counter slots, got {bad_where}"
+            )
         for field in ("openings", "wd_scenes"):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
@@ -131,6 +142,7 @@ class Preset:
         d = dict(d)
         d["tasks"] = tuple(tuple(t) for t in d["tasks"])
         d["eval_tasks"] = tuple(d["eval_tasks"])
+        d["subtask_where"] = tuple(d.get("subtask_where", ()))
         if "model" in d:
             d["model"] = ModelSize(**d["model"])
         return cls(**d)
@@ -152,6 +164,7 @@ class Preset:
             n_items=self.task_items.get(name),
             image_size=self.image_size,
             palette=self.palette,
+            subtask_where=name in self.subtask_where,
             **overrides,
         )
 

@@ -120,8 +120,16 @@ def project_boxes(task, layout, qpos: np.ndarray, size: int) -> np.ndarray:
 _NUMBERS = ("zero", "one", "two", "three", "four", "five", "six")
 
 
-def web_items(image: np.ndarray, names: Sequence[str], boxes: np.ndarray, where: str) -> list[dict]:
-    """Caption, VQA (colour, count, left / right) and detection items for one scene image."""
+def web_items(
+    image: np.ndarray,
+    names: Sequence[str],
+    boxes: np.ndarray,
+    where: str,
+    places: Sequence[str] | None = None,
+) -> list[dict]:
+    """Caption, VQA (colour, count, left / right) and detection items for one scene image; with
+    `places` (each item's counter slot in words, `experts.where_words`), also "where is the red cup?"
+    -> "back left" for every visible item whose name is unique in the scene."""
     seen = [(n, b) for n, b in zip(names, boxes, strict=True) if np.isfinite(b).all()]
     img = {"base_0_rgb": image}
     out = []
@@ -141,6 +149,10 @@ def web_items(image: np.ndarray, names: Sequence[str], boxes: np.ndarray, where:
     if len(seen) > 1:
         left = min(seen, key=lambda nb: nb[1][1] + nb[1][3])[0]
         add("which item is on the left?", left)
+    if places is not None:
+        for n, b, place in zip(names, boxes, places, strict=True):
+            if np.isfinite(b).all() and list(names).count(n) == 1:
+                add(f"where is the {n}?", place)
     add("detect", "", names=[n for n, _ in seen], boxes=np.stack([b for _, b in seen]))
     return out
 
@@ -265,7 +277,12 @@ def _scene_items(task, layout, i: int, qpos: np.ndarray, image: np.ndarray, size
 
     lay = jax.tree.map(lambda x: x[i], layout)
     names = [task.describe(c, k) for c, k in zip(lay.item_category, lay.item_colour, strict=True)]
-    return web_items(image, names, project_boxes(task, lay, qpos, size), where)
+    places = None
+    if task.config.subtask_where:
+        from embodiments.sim.experts import where_words
+
+        places = [where_words(qpos[a : a + 2]) for a in task.item_qadr]
+    return web_items(image, names, project_boxes(task, lay, qpos, size), where, places)
 
 
 def scene_web_items(task, n: int, *, seed: int, size: int, where: str, batch: int = 256) -> list[dict]:

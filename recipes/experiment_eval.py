@@ -104,6 +104,7 @@ class VLAPolicy:
         )
         self.subtasks: list[list[str]] = []  # per call: the decoded subtask of every episode
         self.prompts: list[list[str]] = []  # per call: every episode's prompt
+        self.places: list[list[str]] = []  # per call, with `subtask_where`: where the named item is
 
     def observation(self, images: dict, state: np.ndarray, prompts: list[str]):
         from pi05 import Observation
@@ -149,6 +150,12 @@ class VLAPolicy:
 
         state = np.asarray(obs["state"], np.float32)
         self.prompts.append(list(obs["prompt"]))
+        if self.task.config.subtask_where and "sim" in obs:
+            from embodiments.sim.experts import where_words
+
+            sim = obs["sim"]
+            xy = np.asarray(sim.data.xpos)[:, self.task.item_body, :2]
+            self.places.append([where_words(xy[i, int(t)]) for i, t in enumerate(np.asarray(sim.target))])
         o = self.observation({k: np.asarray(v) for k, v in obs["images"].items()}, state, list(obs["prompt"]))
         p = self.preset
         if prev is not None:
@@ -187,14 +194,24 @@ def subtask_names_prompt_item(policy: VLAPolicy) -> float | None:
     """Share of episodes whose first decoded subtask ("pick up the red cup") names an item that their
     prompt names ("put the red cup in the sink"): how often the high level follows the prompt, apart
     from the low level. None without hierarchical calls."""
-    from embodiments.sim.experts import PICK_TEXT
+    from embodiments.sim.experts import pick_item
 
     if not policy.subtasks:
         return None
-    hits = [
-        sub.startswith(PICK_TEXT) and sub[len(PICK_TEXT) :].strip() in prompt
-        for sub, prompt in zip(policy.subtasks[0], policy.prompts[0], strict=True)
-    ]
+    hits = []
+    for sub, prompt in zip(policy.subtasks[0], policy.prompts[0], strict=True):
+        item = pick_item(sub.strip())
+        hits.append(bool(item) and item in prompt)
+    return float(np.mean(hits))
+
+
+def subtask_names_item_place(policy: VLAPolicy) -> float | None:
+    """With `subtask_where`: share of episodes whose first decoded subtask ends in the words of the
+    slot where the prompt's item is ("... back left"), i.e. the high level found the item in the
+    image. None without hierarchical calls or without `subtask_where`."""
+    if not policy.subtasks or not policy.places:
+        return None
+    hits = [sub.strip().endswith(" " + place) for sub, place in zip(policy.subtasks[0], policy.places[0], strict=True)]
     return float(np.mean(hits))
 
 
@@ -251,6 +268,9 @@ def evaluate_task(preset, task, policy, *, seed: int, video_episodes: int = 0) -
     hl = subtask_names_prompt_item(policy) if isinstance(policy, VLAPolicy) else None
     if hl is not None:
         summary["subtask_names_prompt_item"] = hl
+    place = subtask_names_item_place(policy) if isinstance(policy, VLAPolicy) else None
+    if place is not None:
+        summary["subtask_names_item_place"] = place
     return summary, result
 
 
@@ -371,6 +391,11 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
                 f"- language following, high level alone: the first decoded subtask names the prompt's "
                 f"item in {lf['subtask_names_prompt_item']:.2f} of the episodes (the low level's first "
                 f"pick: {lf['follow']:.2f})"
+            )
+        if lf is not None and lf.get("subtask_names_item_place") is not None:
+            lines.append(
+                f"- language following, high level grounding: the first decoded subtask names the slot "
+                f"of the prompt's item in {lf['subtask_names_item_place']:.2f} of the episodes"
             )
         if lf is not None and "follow_given_pick_counts" in lf:
             k, m = lf["follow_given_pick_counts"]

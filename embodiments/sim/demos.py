@@ -50,6 +50,9 @@ def rollout(
             raise ValueError(f"rollout target: expected shape ({n},), got {target.shape}")
         state = dataclasses.replace(state, target=np.asarray(target, np.int32))
     initial = state
+    # Where each item starts: a pick names the slot the item sits in until it is picked (also in the
+    # one-step relabel after a place, when the item is already in the sink).
+    item_xy = np.asarray(state.data.xpos)[:, task.item_body, :2]
     frames, states, actions, kinds, items = [], [], [], [], []
     for _ in range(task.config.horizon):
         obs = jax.tree.map(np.asarray, observe(state))
@@ -71,7 +74,7 @@ def rollout(
                 "actions": np.stack([a[i] for a in actions]),
                 "prompt": task.prompt(layout, int(state.target[i])),
                 "subtask": [
-                    experts.subtask_text(task, k[i], it[i], layout)
+                    experts.subtask_text(task, k[i], it[i], layout, item_xy[i, it[i]])
                     for k, it in zip(kinds, items, strict=True)
                 ],
                 "embodiment": task.robot.name,

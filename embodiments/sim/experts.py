@@ -28,12 +28,45 @@ DOWN = jnp.array([0.0, 0.0, -1.0])
 PICK_TEXT = "pick up the "  # the pick subtask's words before the item (parsed by the main job's report)
 
 
-def subtask_text(task: Task, kind: int, item: int, layout) -> str:
-    """Host-side text of a subtask label (`layout` fields as numpy, one episode)."""
+ROW_WORDS = ("front", "middle", "back")  # by `tasks.SLOT_X`: the row nearest the robot is the front
+COLUMN_WORDS = ("right", "middle", "left")  # by `tasks.SLOT_Y`, as the robot faces +x
+
+
+def where_words(xy) -> str:
+    """The counter slot nearest a base-frame xy in words: its row, then its column ("back left")."""
+    from embodiments.sim.tasks import SLOT_X, SLOT_Y
+
+    x, y = float(xy[0]), float(xy[1])
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise ValueError(f"where_words: expected a finite xy, got {(x, y)}")
+    row = int(np.argmin([abs(x - s) for s in SLOT_X]))
+    col = int(np.argmin([abs(y - s) for s in SLOT_Y]))
+    return f"{ROW_WORDS[row]} {COLUMN_WORDS[col]}"
+
+
+def pick_item(subtask: str) -> str | None:
+    """The item a pick subtask names ("pick up the red cup [back left]" -> "red cup"), else None."""
+    if not subtask.startswith(PICK_TEXT):
+        return None
+    words = subtask[len(PICK_TEXT) :].split()
+    if len(words) >= 4 and words[-2] in ROW_WORDS and words[-1] in COLUMN_WORDS:
+        words = words[:-2]
+    return " ".join(words)
+
+
+def subtask_text(task: Task, kind: int, item: int, layout, item_xy=None) -> str:
+    """Host-side text of a subtask label (`layout` fields as numpy, one episode). With
+    `task.config.subtask_where`, a pick also names the slot of the item at `item_xy` (its base-frame
+    position now)."""
     desc = task.describe(layout.item_category[item], layout.item_colour[item])
     goal = {"dishes_in_sink": "sink", "language_following": "sink", "items_in_drawer": "drawer"}
+    pick = f"{PICK_TEXT}{desc}"
+    if task.config.subtask_where and int(kind) == PICK:
+        if item_xy is None:
+            raise ValueError(f"subtask_text: task {task.config.name!r} has subtask_where, so item_xy is needed")
+        pick = f"{pick} {where_words(item_xy)}"
     return [
-        f"{PICK_TEXT}{desc}",
+        pick,
         f"put the {desc} in the {goal.get(task.config.name, 'basket')}",
         "open the drawer",
         "close the drawer",

@@ -59,6 +59,10 @@ class TaskConfig:
     # "random": every fixture (counter, sink, walls, ...) gets a random tint per scene (domain
     # randomisation); "fixed": fixtures keep the scene's default colours, items and light still vary.
     palette: str = "random"
+    # Pick subtasks also say where the item is ("pick up the red cup back left": the counter slot's row
+    # and column, `experts.where_words`), so the high level grounds the named item in text and the low
+    # level goes to a named place (the subtask as a spatial step, as embodied chain-of-thought does).
+    subtask_where: bool = False
 
     def __post_init__(self):
         if self.palette not in ("random", "fixed"):
@@ -444,9 +448,14 @@ class Task:
         raise NotImplementedError
 
 
+SLOT_X = (0.36, 0.48, 0.6)  # the counter slots' rows (base frame, m): nearest the robot first
+SLOT_Y = (-0.14, -0.01, 0.12)  # and columns: the robot's right first
+
+
 @functools.cache
 def _slots() -> np.ndarray:
-    xs, ys = np.array([0.36, 0.48, 0.6]), np.array([-0.14, -0.01, 0.12])
+    """The 3 x 3 counter slots' xy (base frame)."""
+    xs, ys = np.array(SLOT_X), np.array(SLOT_Y)
     return np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float32)
 
 
