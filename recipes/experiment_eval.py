@@ -211,7 +211,8 @@ def subtask_names_item_place(policy: VLAPolicy) -> float | None:
     image. None without hierarchical calls or without `subtask_where`."""
     if not policy.subtasks or not policy.places:
         return None
-    hits = [sub.strip().endswith(" " + place) for sub, place in zip(policy.subtasks[0], policy.places[0], strict=True)]
+    pairs = zip(policy.subtasks[0], policy.places[0], strict=True)
+    hits = [sub.strip().endswith(" " + place) for sub, place in pairs]
     return float(np.mean(hits))
 
 

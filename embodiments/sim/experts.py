@@ -63,7 +63,8 @@ def subtask_text(task: Task, kind: int, item: int, layout, item_xy=None) -> str:
     pick = f"{PICK_TEXT}{desc}"
     if task.config.subtask_where and int(kind) == PICK:
         if item_xy is None:
-            raise ValueError(f"subtask_text: task {task.config.name!r} has subtask_where, so item_xy is needed")
+            name = task.config.name
+            raise ValueError(f"subtask_text: task {name!r} has subtask_where, so item_xy is needed")
         pick = f"{pick} {where_words(item_xy)}"
     return [
         pick,

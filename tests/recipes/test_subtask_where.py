@@ -73,7 +73,8 @@ def test_web_items_ask_where_unique_visible_items_are():
     where = {it["prompt"]: it["target"] for it in items if it["prompt"].startswith("where")}
     # The two red cups are ambiguous, the plate is out of view: only the bowl is asked about.
     assert where == {"where is the blue bowl?": "front right"}
-    assert not any(it["prompt"].startswith("where") for it in experiment_data.web_items(img, names, boxes, "x"))
+    plain = experiment_data.web_items(img, names, boxes, "x")
+    assert not any(it["prompt"].startswith("where") for it in plain)
 
 
 def test_place_metric_and_preset_checks():
