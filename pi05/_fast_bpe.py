@@ -67,6 +67,8 @@ from pi05._fast_zeros import MAX_RUN, ZeroRuns
 __all__ = ["CachedBpe", "byte_level_tables"]
 
 _APOSTROPHE = ord("'")
+# Code classes of the cut rule (`_class_tables`).
+_NCLASS = 5
 # Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
 _MAX_ENTRIES = 1 << 21
 _BLOCK_CODES = 1 << 20
@@ -174,7 +176,7 @@ class CachedBpe(PieceCache):
         c5 = class5[f]
         word = np.empty(f.size + 1, bool)
         word[0] = word[-1] = True
-        word[1:-1] = pair_cut[c5[:-1] * 5 + c5[1:]]
+        word[1:-1] = pair_cut[c5[:-1] * _NCLASS + c5[1:]]
         word[row0] = True
         edge = word.copy()
         check = np.zeros(f.size, bool)
@@ -204,15 +206,25 @@ class CachedBpe(PieceCache):
         return word[:-1] | check, check, word, edge
 
     def _class_tables(self) -> tuple[np.ndarray, np.ndarray]:
-        """(class of each code: 0 none / 1 letter / 2 number / 3 other / 4 apostrophe, whether the
-        pre-tokenizer starts a new word between classes l and r, at l * 5 + r)."""
+        """(class of each code: 0 whitespace / 1 letter / 2 number / 3 other / 4 apostrophe, whether
+        the pre-tokenizer must start a new word between classes l and r, at l * _NCLASS + r). Besides
+        class changes between non-whitespace (not after an apostrophe, which may open a
+        contraction): before whitespace after a non-whitespace (no word but the whitespace ones
+        holds whitespace after its first code, and none of those looks behind); after an
+        apostrophe before a number (every contraction starts with a letter). Never after
+        whitespace: `\\s+(?!\\S)` looks ahead across the cut (" \\t5" is " ", "\\t", "5", but
+        " \\t" alone is one word)."""
         if self._pair_cut is None:
             c5 = self.classes().copy()
             if self.max_code >= _APOSTROPHE:
                 c5[_APOSTROPHE] = 4
             regex = np.array([0, 1, 2, 3, 3])
-            lc, rc = np.divmod(np.arange(25), 5)
-            self._class5, self._pair_cut = c5, (lc != 0) & (rc != 0) & (lc != 4) & (regex[lc] != regex[rc])
+            lc, rc = np.divmod(np.arange(_NCLASS * _NCLASS), _NCLASS)
+            lws, rws = regex[lc] == 0, regex[rc] == 0
+            cut = ~lws & ~rws & (lc != 4) & (regex[lc] != regex[rc])
+            cut |= ~lws & rws
+            cut |= (lc == 4) & (rc == 2)
+            self._class5, self._pair_cut = c5, cut
         assert self._pair_cut is not None
         return self._class5, self._pair_cut
 
@@ -338,7 +350,7 @@ class CachedBpe(PieceCache):
         class5, pair_cut = self._class_tables()
         at = owner * n + c
         left = class5[flat[np.maximum(at - 1, 0)]]
-        word = (c == 0) | (self._tok_lead[toks[cand]] & pair_cut[left * 5 + class5[flat[at]]])
+        word = (c == 0) | (self._tok_lead[toks[cand]] & pair_cut[left * _NCLASS + class5[flat[at]]])
         start_j, start_c = np.zeros(b, np.int64), np.zeros(b, np.int64)  # row start if none
         hit = np.flatnonzero(word)  # in row order: the last write per row is its last hit
         start_j[owner[hit]] = (cand - np.repeat(pre_at, k))[hit]

@@ -15,6 +15,7 @@ from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, ranges, text, un
 from pi05._fast_merges import MergeRules, byte_symbols
 
 _APOSTROPHE = ord("'")
+_SPACE = ord(" ")
 # Bits of a piece key that count its leading zeros (longer leads take the string path).
 _LEAD_BITS = 16
 # The direct table of short pieces: lead < 2 ** 6, rest of <= 2 codes of <= 8 bits (4 MiB at 7 bits).
@@ -178,8 +179,7 @@ class PieceCache:
         piece = np.repeat(np.arange(m), lens)
         size = np.where(codes < 0x80, 1, np.where(codes < 0x800, 2, 3))
         nbytes = np.bincount(piece, weights=size, minlength=m).astype(np.int64)
-        spaced = np.bincount(piece[self.classes()[codes] == 0], minlength=m) > 0
-        apostrophe = np.bincount(piece[codes == _APOSTROPHE], minlength=m) > 0
+        spaced, apostrophe = self._piece_kinds(codes, piece, starts, lens)
         ids_len = np.zeros(m, np.int64)
         parts: list[tuple[np.ndarray, np.ndarray]] = []  # (string index, ids)
         words = np.flatnonzero(~spaced & ~apostrophe)
@@ -207,6 +207,23 @@ class PieceCache:
         for idx, ids in parts:
             out[ranges(off[idx], ids_len[idx])] = ids
         return self._append(out, ids_len)
+
+    def _piece_kinds(self, codes, piece, starts, lens) -> tuple[np.ndarray, np.ndarray]:
+        """Which pieces may not be one pre-tokenizer word: (holding whitespace, other than a space
+        that opens the piece or a lone whitespace code; holding an apostrophe before a letter).
+        The word cuts (CachedBpe._class_tables) leave the others one word each: a class run, a
+        space + a class run (` ?\\p{L}+` and the like) or one whitespace code (at a row's end), and
+        an apostrophe that no letter follows opens no contraction."""
+        m = starts.size
+        cls = self.classes()[codes]
+        ws = np.flatnonzero(cls == 0)
+        ws_count = np.bincount(piece[ws], minlength=m)
+        first = codes[exclusive_cumsum(lens)[:-1]]
+        one_word = (ws_count == 1) & (self.classes()[first] == 0) & ((first == _SPACE) | (lens == 1))
+        spaced = (ws_count > 0) & ~one_word
+        apos = np.flatnonzero(codes[:-1] == _APOSTROPHE)
+        apos = apos[(cls[apos + 1] == 1) & (piece[apos + 1] == piece[apos])]
+        return spaced, np.bincount(piece[apos], minlength=m) > 0
 
     def _append(self, ids: np.ndarray, ids_len: np.ndarray) -> np.ndarray:
         """New entries holding `ids` back to back, `ids_len` each; returns their entry numbers."""
