@@ -90,23 +90,34 @@ class KeyTable:
 
 
 def unique_pairs(k1: np.ndarray, k2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct keys `(k1, k2)`: (index of each one's first occurrence, inverse: which distinct key
-    each input is). Sorts one 64-bit mix of the pair (a 2-column `np.unique` sorts far slower) and
-    checks that equal mixes are equal keys, so a collision costs time, never a wrong answer."""
-    h = (k1 * _M1) ^ ((k2 ^ (k2 >> np.uint64(31))) * _M3)
-    order = np.argsort(h, kind="stable")
-    hs = h[order]
-    head = np.ones(h.size, bool)
-    head[1:] = hs[1:] != hs[:-1]
-    group = np.cumsum(head) - 1
-    rep = order[head]
-    if (k1[order] != k1[rep][group]).any() or (k2[order] != k2[rep][group]).any():
-        both = np.stack([k1, k2], axis=1)
-        _, first, inv = np.unique(both, axis=0, return_index=True, return_inverse=True)
-        return first, inv.reshape(-1)
-    inv = np.empty(h.size, np.int64)
-    inv[order] = group
-    return rep, inv
+    """Distinct keys `(k1, k2)`: (index of one occurrence of each, in index order; inverse: which
+    distinct key each input is). Linear probing in a scratch table of twice the keys' count: each
+    round, keys at free slots write their index there (the last write stays), and every key whose
+    slot holds an equal key is done; the others probe on. Exact keys are compared, so a hash
+    collision costs a probe, never a wrong answer; about half the time of sorting a 64-bit mix."""
+    n = k1.size
+    log2 = max(4, (2 * n).bit_length())
+    mask = (1 << log2) - 1
+    h = (k1 * _M1) ^ ((k2 ^ (k2 >> np.uint64(29))) * _M2)
+    h ^= h >> np.uint64(32)
+    h *= _M3
+    pos = (h >> np.uint64(64 - log2)).astype(np.int64)
+    owner = np.full(1 << log2, -1, np.int64)
+    inv = np.empty(n, np.int64)
+    todo = np.arange(n)
+    while todo.size:
+        p = pos[todo]
+        free = owner[p] < 0
+        owner[p[free]] = todo[free]
+        own = owner[p]
+        same = (k1[own] == k1[todo]) & (k2[own] == k2[todo])
+        inv[todo[same]] = own[same]
+        todo = todo[~same]
+        pos[todo] = (pos[todo] + 1) & mask
+    rep = np.flatnonzero(inv == np.arange(n))
+    rank = np.empty(n, np.int64)
+    rank[rep] = np.arange(rep.size)
+    return rep, rank[inv]
 
 
 class Grow:

@@ -245,7 +245,9 @@ class PieceCache:
         # One string with a NUL after each piece (no byte-level symbol is NUL), split in C.
         m = nbytes.size
         spaced = np.zeros(sym.size + m, np.uint32)
-        spaced[np.arange(sym.size) + np.repeat(np.arange(m), nbytes)] = sym
+        keep = np.ones(sym.size + m, bool)
+        keep[np.cumsum(nbytes + 1) - 1] = False
+        spaced[keep] = sym
         words = text(spaced).split("\x00")[:-1]
         groups = np.array_split(np.arange(len(words)), min(len(words), self.threads))
         lists = [words[g[0] : g[-1] + 1] for g in groups]
