@@ -177,8 +177,11 @@ class PieceCache:
         m = starts.size
         codes = flat[ranges(starts, lens)]
         piece = np.repeat(np.arange(m), lens)
-        size = np.where(codes < 0x80, 1, np.where(codes < 0x800, 2, 3))
-        nbytes = np.bincount(piece, weights=size, minlength=m).astype(np.int64)
+        if codes.size and codes.max() < 0x80:  # one UTF-8 byte per code (the usual FAST codes)
+            nbytes = np.asarray(lens, np.int64)
+        else:
+            size = np.where(codes < 0x80, 1, np.where(codes < 0x800, 2, 3))
+            nbytes = np.bincount(piece, weights=size, minlength=m).astype(np.int64)
         spaced, apostrophe = self._piece_kinds(codes, piece, starts, lens)
         ids_len = np.zeros(m, np.int64)
         parts: list[tuple[np.ndarray, np.ndarray]] = []  # (string index, ids)
