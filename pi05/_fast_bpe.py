@@ -27,7 +27,9 @@ How (per block of rows, all steps vectorised over the block):
 Why the ids are the tokenizer's ids for the whole string:
 - Word cuts: where the GPT-2 regex of the ByteLevel pre-tokenizer must start a new word, i.e. the
   regex class (letter, number, other) changes between two non-space characters and the left one is
-  not an apostrophe (which can open a contraction). BPE never crosses words.
+  not an apostrophe (which can open a contraction), before whitespace after a non-whitespace, and
+  after an apostrophe before a digit (`_class_tables`). Both sides then pre-tokenize as in the whole
+  string (no cut after whitespace: its lookahead would see across). BPE never crosses words.
 - Zero cuts and window edges split a word inside a run of the zero coefficient's class, with two more
   characters of that class on the left (so no contraction such as 'll is split) and one on the right
   (not an apostrophe): the pre-tokenizer then gives each side the same words as the whole string,

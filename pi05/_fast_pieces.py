@@ -237,13 +237,13 @@ class PieceCache:
         return new
 
     def _encode_words(self, codes, nbytes, flat, starts, lens) -> tuple[np.ndarray, np.ndarray]:
-        """Encode pieces that are one pre-tokenizer word each with the tokenizer's own model. A piece
-        without space-class characters or apostrophes is one class run (every class change is a
-        word cut, and so a piece boundary), hence one regex word. Their byte-level symbols are made
-        here, vectorised, and handed over pre-tokenized to a copy of the tokenizer without
-        pre-tokenizer, which skips its regex and byte mapping (a third of its time on FAST pieces),
-        in one list per thread. Ids are split back by their byte lengths; any mismatch sends the
-        pieces through the whole tokenizer one by one."""
+        """Encode pieces that are one pre-tokenizer word each with the tokenizer's own model (a class
+        run, or a space + a class run: every class change is a word cut, and so a piece boundary;
+        `_piece_kinds` picks them). Their byte-level symbols are made here, vectorised, and handed
+        over pre-tokenized to a copy of the tokenizer without pre-tokenizer, which skips its regex
+        and byte mapping (a third of its time on FAST pieces), in one list per thread. Ids are split
+        back by their byte lengths; any mismatch sends the pieces through the whole tokenizer one
+        by one."""
         sym = byte_symbols(codes)
         # One string with a NUL after each piece (no byte-level symbol is NUL), split in C.
         m = nbytes.size
