@@ -152,9 +152,9 @@ def train_stage(
 ) -> dict[str, Any]:
     """Train one stage into ``out_dir`` (resumes from its checkpoints); writes model.eqx and summary.json."""
     from pi05.train import LoopConfig, OptimConfig, TrainConfig, Trainer, fit
+    from pi05.train.filters import reinit
     from pi05.train.losses import vla_loss
     from recipes import experiment_data, zoo
-    from recipes.train import reinit
 
     done = out_dir / "summary.json"
     if done.exists():

@@ -21,16 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from pathlib import Path
 from typing import Annotated
 
 import equinox as eqx
-import jax
 import jax.random as jr
 import numpy as np
 import tyro
 
+from pi05.train.filters import reinit
 from recipes import stages
 
 
@@ -87,20 +86,6 @@ def model_config(stage: stages.Stage):
     if stage.max_token_len is not None:
         cfg = dataclasses.replace(cfg, max_token_len=stage.max_token_len)
     return cfg
-
-
-def reinit(model, fresh, patterns):
-    """Leaves of ``model`` whose path matches a pattern are taken from ``fresh`` (same structure)."""
-    from pi05.train.filters import path_str
-
-    rx = [re.compile(p) for p in patterns]
-    flat_fresh = {path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(fresh)[0]}
-
-    def pick(path, x):
-        name = path_str(path)
-        return flat_fresh[name] if any(r.search(name) for r in rx) else x
-
-    return jax.tree_util.tree_map_with_path(pick, model)
 
 
 def fit_fast(sources, stats, horizon, max_chunks: int = 4096):

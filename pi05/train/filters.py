@@ -103,3 +103,16 @@ def check_patterns_match(tree: PyTree, field: str, patterns: Sequence[str]) -> N
         if not any(rx.search(s) for s in paths):
             sample = ", ".join(paths[:8])
             raise ValueError(f"{field}: pattern {p!r} matches no parameter; some paths are: {sample}")
+
+
+def reinit(model, fresh, patterns):
+    """Leaves of ``model`` whose path matches a pattern (regex on `path_str`) are taken from ``fresh``
+    (same structure): a stage that re-initialises a part, e.g. the action expert for post-training."""
+    rx = [re.compile(p) for p in patterns]
+    flat_fresh = {path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(fresh)[0]}
+
+    def pick(path, x):
+        name = path_str(path)
+        return flat_fresh[name] if any(r.search(name) for r in rx) else x
+
+    return jax.tree_util.tree_map_with_path(pick, model)
