@@ -213,12 +213,16 @@ PRESETS = {
         posttrain_steps=2200,
         lr=1.5e-3,
     ),
-    # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps.
+    # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's
+    # lessons (fixed fixture colours, many cheap opening scenes for the Panda tasks).
     "small": Preset(
         name="small",
         tasks=_ALL,
         eval_tasks=tuple(t for t, _ in _ALL),
         demos=256,
+        palette="fixed",
+        openings={"dishes_in_sink": 1024, "language_following": 1024},
+        opening_share=1.0,
         eval_episodes=64,
         image_size=32,
         model=ModelSize(
