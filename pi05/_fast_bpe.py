@@ -108,6 +108,8 @@ class CachedBpe(PieceCache):
         self.reason = self.reason or self._rules.reason
         r = self._rules
         self._tok_nbytes, self._tok_nchars, self._tok_lead = r.tok_nbytes, r.tok_nchars, r.tok_lead
+        # id -> its Python int, shared by every id list returned (`_encode_block`).
+        self._id_objects = np.array(list(range(self._tok_nbytes.size)), dtype=object)
         if self.reason is None:
             # The same model without pre-tokenizer (`_encode_words`); the ids are the model's.
             raw = {**cfg, "pre_tokenizer": None, "post_processor": None, "decoder": None}
@@ -327,8 +329,12 @@ class CachedBpe(PieceCache):
         out = np.empty(int(off[-1]), np.int32)
         out[ranges(off[:-1], pre_len)] = pool[ranges(pre_at, pre_len)]
         out[ranges(off[:-1] + pre_len, tail_len)] = self._tok.a[ranges(tail_at, tail_len)]
-        with gc_paused():  # one list per row: faster than slicing one big list (and freeing it)
-            return [out[a:e].tolist() for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+        # One list per row (faster than slicing one big list, and freeing it) of the shared int
+        # objects of the ids: `tolist` on int32 would allocate an int per id above 256, and the
+        # fresh memory of a million ints costs as much again as the lists.
+        objs = self._id_objects[out]
+        with gc_paused():
+            return [objs[a:e].tolist() for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
 
     def _settle(self, v, q, toks, pre_at, pre_len, tail_entry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rows `v` whose split at q failed its check: (their ids back to back, each row's first id,

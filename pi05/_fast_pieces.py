@@ -73,14 +73,36 @@ class PieceCache:
             c1 = np.where(rl >= 1, flat[np.minimum(rs0, last)].astype(np.int64) + 1, 0)
             c2 = np.where(rl >= 2, flat[np.minimum(rs0 + 1, last)].astype(np.int64) + 1, 0)
             direct = lead[short] | (c1 << _DIRECT_LEAD_BITS) | (c2 << (_DIRECT_LEAD_BITS + bits))
-            entry[short] = self._direct[direct]
-        todo = np.flatnonzero(entry < 0)
-        if not todo.size:
-            return entry
-        self._lookup_packed(flat, nonzero, starts, lens, lead, rest_start, rest_len, entry, todo, bits)
-        if short is not None and direct is not None:
-            self._direct[direct] = entry[short]
+            found = self._direct[direct]
+            entry[short] = found
+            unseen = found < 0
+            if unseen.any():
+                entry[short[unseen]] = self._add_direct(flat, starts, lens, short[unseen], direct[unseen])
+            todo = np.flatnonzero(entry < 0)
+        else:
+            todo = np.arange(starts.size)
+        if todo.size:
+            self._lookup_packed(flat, nonzero, starts, lens, lead, rest_start, rest_len, entry, todo, bits)
         return entry
+
+    def _add_direct(self, flat, starts, lens, pieces, keys) -> np.ndarray:
+        """Entries of short pieces the direct table lacks (`keys`: their exact direct keys). The
+        table itself deduplicates them: each piece writes its marker at its key (the last write
+        stays), so every piece reads back one representative of its key. Only those are encoded;
+        the table then holds their entries (its markers are undone if encoding raises)."""
+        marker = -2 - np.arange(keys.size)
+        self._direct[keys] = marker
+        owner = -2 - self._direct[keys].astype(np.int64)
+        rep = np.flatnonzero(owner == np.arange(keys.size))
+        try:
+            new = self._add(flat, starts[pieces[rep]], lens[pieces[rep]])
+        except BaseException:
+            self._direct[keys] = -1
+            raise
+        self._direct[keys[rep]] = new
+        rank = np.empty(keys.size, np.int64)
+        rank[rep] = np.arange(rep.size)
+        return new[rank[owner]]
 
     def _lookup_packed(
         self, flat, nonzero, starts, lens, lead, rest_start, rest_len, entry, todo, bits
