@@ -12,7 +12,8 @@ How (per block of rows, all steps vectorised over the block):
    zero-only tokens, pi05/_fast_zeros.py), so the per-code passes below see only the codes before
    it. The split is checked like any zero cut; where it fails (15 % of 50 x 32 rows: a long token
    spans the last nonzero code), both sides' ids are joined and settled by the repair of step 2 on
-   a segment of the row (`_settle`: from a word boundary before the split to a checked zero cut).
+   a segment of the row (`_settle`, pi05/_fast_tails.py: from a word boundary before the split to a
+   checked zero cut).
 1. Cut where the pre-tokenizer must start a new word (word cuts: never checked) and before every
    zero run inside a word (zero cuts: checked). Look each piece up; unseen pieces go to `tokenizers`.
 2. The block is now a flat token sequence. Every checked boundary between two tokens a | b is tested
@@ -20,7 +21,8 @@ How (per block of rows, all steps vectorised over the block):
    joined text (a window, also cached: windows are two or three tokens and recur a lot), grown to
    the nearest boundaries where a cut is allowed, and the window's new edges are checked next round.
    Rounds end when every checked boundary passes; each round only grows windows, so they end. The
-   first round works on the whole block, later ones (a few boundaries) near them (`_repair_near`).
+   first round works on the whole block, later ones (a few boundaries) near them (the rounds are in
+   pi05/_fast_repair.py).
    For vocabularies up to 2048 ids, `_compatible` is one lookup in a table of all pairs built with
    the tokenizer (pi05/_fast_merges.py); `clear()` keeps it, as it depends on the tokenizer alone.
 
@@ -53,7 +55,6 @@ string goes to `tokenizers` whole.
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import threading
@@ -63,25 +64,16 @@ import tokenizers
 
 from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, gc_paused, ranges, text
 from pi05._fast_merges import MergeRules, byte_level_tables, unsupported
-from pi05._fast_pieces import _DIRECT_CODE_BITS, _DIRECT_LEAD_BITS, PieceCache
-from pi05._fast_zeros import MAX_RUN, ZeroRuns
+from pi05._fast_pieces import _DIRECT_CODE_BITS, _DIRECT_LEAD_BITS, NCLASS
+from pi05._fast_tails import TailSplits
+from pi05._fast_zeros import ZeroRuns
 
 __all__ = ["CachedBpe", "byte_level_tables"]
 
 _APOSTROPHE = ord("'")
-# Code classes of the cut rule (`_class_tables`).
-_NCLASS = 5
 # Cache bounds: beyond these the piece cache starts over (memory stays bounded on endless streams).
 _MAX_ENTRIES = 1 << 21
 _BLOCK_CODES = 1 << 20
-# Repair rounds with fewer failing boundaries than 1 / _LOCAL_RATIO of the tokens work near them,
-# looking at most _NEAR tokens away for a window's ends.
-_LOCAL_RATIO = 64
-_NEAR = 16
-# A failed tail split is settled on a segment: back to a word boundary among the last _SETTLE_BACK
-# ids before it, forward over the first _SETTLE_TAIL ids of the zero run.
-_SETTLE_BACK = 64
-_SETTLE_TAIL = 2
 
 
 def _cores() -> int:
@@ -91,7 +83,7 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-class CachedBpe(PieceCache):
+class CachedBpe(TailSplits):
     """`encode(codes [B, N]) -> B id lists`, equal to `bpe.encode_batch` on the code strings."""
 
     def __init__(self, bpe: tokenizers.Tokenizer, *, zero: int, max_code: int, threads: int | None = None):
@@ -108,8 +100,6 @@ class CachedBpe(PieceCache):
         self.reason = self.reason or self._rules.reason
         r = self._rules
         self._tok_nbytes, self._tok_nchars, self._tok_lead = r.tok_nbytes, r.tok_nchars, r.tok_lead
-        # id -> its Python int, shared by every id list returned (`_encode_block`).
-        self._id_objects = np.array(list(range(self._tok_nbytes.size)), dtype=object)
         if self.reason is None:
             # The same model without pre-tokenizer (`_encode_words`); the ids are the model's.
             raw = {**cfg, "pre_tokenizer": None, "post_processor": None, "decoder": None}
@@ -177,10 +167,13 @@ class CachedBpe(PieceCache):
         one more slot, the block's end."""
         class5, pair_cut = self._class_tables()
         row0 = rs[:-1]
-        c5 = class5[f]
+        c5 = np.take(class5, f)  # take: faster than indexing on millions of codes
         word = np.empty(f.size + 1, bool)
         word[0] = word[-1] = True
-        word[1:-1] = pair_cut[c5[:-1] * _NCLASS + c5[1:]]
+        # pair_cut as the bits of one word, shifted by the uint8 pair index: no gather (whose
+        # index numpy would first widen to 64 bits). NCLASS ** 2 <= 32.
+        bits = np.uint32(sum(1 << int(i) for i in np.flatnonzero(pair_cut)))
+        word[1:-1] = (bits >> (c5[:-1] * NCLASS + c5[1:])) & 1
         word[row0] = True
         edge = word.copy()
         check = np.zeros(f.size, bool)
@@ -211,7 +204,7 @@ class CachedBpe(PieceCache):
 
     def _class_tables(self) -> tuple[np.ndarray, np.ndarray]:
         """(class of each code: 0 whitespace / 1 letter / 2 number / 3 other / 4 apostrophe, whether
-        the pre-tokenizer must start a new word between classes l and r, at l * _NCLASS + r). Besides
+        the pre-tokenizer must start a new word between classes l and r, at l * NCLASS + r). Besides
         class changes between non-whitespace (not after an apostrophe, which may open a
         contraction): before whitespace after a non-whitespace (no word but the whitespace ones
         holds whitespace after its first code, and none of those looks behind); after an
@@ -223,7 +216,7 @@ class CachedBpe(PieceCache):
             if self.max_code >= _APOSTROPHE:
                 c5[_APOSTROPHE] = 4
             regex = np.array([0, 1, 2, 3, 3])
-            lc, rc = np.divmod(np.arange(_NCLASS * _NCLASS), _NCLASS)
+            lc, rc = np.divmod(np.arange(NCLASS * NCLASS), NCLASS)
             lws, rws = regex[lc] == 0, regex[rc] == 0
             cut = ~lws & ~rws & (lc != 4) & (regex[lc] != regex[rc])
             cut |= ~lws & rws
@@ -260,48 +253,6 @@ class CachedBpe(PieceCache):
                 out += self._encode_block(v, np.arange(s, e), q[s:e])
             return out
 
-    def _tail_starts(self, v: np.ndarray, ends: np.ndarray | None = None) -> np.ndarray:
-        """Where each row's trailing zero run is split off (n: it is not). Most of a smooth chunk's
-        codes are that run; it is looked up by its length alone, so the per-code passes below only
-        see the codes before it. The split is a zero cut (two codes of the zero's class before it)."""
-        b, n = v.shape
-        q = np.full(b, n, np.int64)
-        zc = self._zero_class()
-        if not zc or n < 3:
-            return q
-        if ends is None:  # the last nonzero of each row: the first of the reversed row
-            rev = v[:, ::-1] != self.zero
-            k = rev.argmax(axis=1)
-            ends = np.where(rev[np.arange(b), k], n - k, 0)
-        rows = np.flatnonzero((ends >= 2) & (ends < n))
-        s = ends[rows]  # one past the last nonzero
-        c5, _ = self._class_tables()
-        base = rows * n + s
-        flat = v.reshape(-1)
-        good = (c5[flat[base - 1]] == zc) & (c5[flat[base - 2]] == zc)
-        q[rows[good]] = s[good]
-        return q
-
-    def _tails(self, m: np.ndarray) -> np.ndarray:
-        """Cache entries of the zero runs of lengths `m` (each >= 1), encoding the unseen ones."""
-        top = int(m.max()) + 1
-        if self._tail_entry.size < top:
-            grown = np.full(max(top, 2 * self._tail_entry.size), -1, np.int64)
-            grown[: self._tail_entry.size] = self._tail_entry
-            self._tail_entry = grown
-        entry = self._tail_entry[m]
-        miss = np.unique(m[entry < 0])
-        if miss.size and self._zeros is not None and self._zero_class() and miss[-1] <= MAX_RUN:
-            lists = self._zeros.encode(miss.tolist())
-            ids_len = np.array([len(x) for x in lists], np.int64)
-            self._tail_entry[miss] = self._append(np.fromiter(itertools.chain(*lists), np.int32), ids_len)
-            entry = self._tail_entry[m]
-        elif miss.size:
-            zeros = np.full(int(miss.max()), self.zero, np.int32)
-            self._tail_entry[miss] = self._add(zeros, np.zeros(miss.size, np.int64), miss)
-            entry = self._tail_entry[m]
-        return entry
-
     def _encode_block(self, v: np.ndarray, rows: np.ndarray, q: np.ndarray) -> list[list[int]]:
         """Rows `rows` of v: codes before q by the piece machinery, the zero run from q by its length.
         The split at q is a zero cut, checked like any other; where a merge crosses it, the row's
@@ -329,216 +280,5 @@ class CachedBpe(PieceCache):
         out = np.empty(int(off[-1]), np.int32)
         out[ranges(off[:-1], pre_len)] = pool[ranges(pre_at, pre_len)]
         out[ranges(off[:-1] + pre_len, tail_len)] = self._tok.a[ranges(tail_at, tail_len)]
-        # One list per row (faster than slicing one big list, and freeing it) of the shared int
-        # objects of the ids: `tolist` on int32 would allocate an int per id above 256, and the
-        # fresh memory of a million ints costs as much again as the lists.
-        objs = self._id_objects[out]
-        with gc_paused():
-            return [objs[a:e].tolist() for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
-
-    def _settle(self, v, q, toks, pre_at, pre_len, tail_entry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rows `v` whose split at q failed its check: (their ids back to back, each row's first id,
-        id counts). Only a segment around the split is settled: from the last word boundary among
-        the row's last `_SETTLE_BACK` ids before it (the pre-tokenizer starts a word there, so no
-        window crosses it; the row's start if none) to the end of the first `_SETTLE_TAIL` ids of
-        the zero run after it. That end is a zero cut, checked like any other: rows that fail it are
-        settled again up to the row's end."""
-        b, n = v.shape
-        flat = v.reshape(-1)
-        tail_tok = self._tok.a
-        t_off, t_len = self._e_off.a[tail_entry], self._e_len.a[tail_entry]
-        # Candidate segment starts: the boundaries before each of the row's last k pre ids.
-        k = np.minimum(pre_len, _SETTLE_BACK)
-        cand = ranges(pre_at + pre_len - k, k)
-        owner = np.repeat(np.arange(b), k)
-        nch = self._tok_nchars[toks[cand]]
-        cs = np.cumsum(nch)
-        row_end = np.repeat(cs[np.cumsum(k) - 1], k)
-        c = np.repeat(q, k) - (row_end - cs + nch)  # code offset of each candidate in its row
-        class5, pair_cut = self._class_tables()
-        at = owner * n + c
-        left = class5[flat[np.maximum(at - 1, 0)]]
-        word = (c == 0) | (self._tok_lead[toks[cand]] & pair_cut[left * _NCLASS + class5[flat[at]]])
-        start_j, start_c = np.zeros(b, np.int64), np.zeros(b, np.int64)  # row start if none
-        hit = np.flatnonzero(word)  # in row order: the last write per row is its last hit
-        start_j[owner[hit]] = (cand - np.repeat(pre_at, k))[hit]
-        start_c[owner[hit]] = c[hit]
-
-        def segments(sel, keep):
-            """Settle rows `sel` from start to `keep` tail ids: (ids, first id per row [len + 1])."""
-            pj, pa, pl = start_j[sel], pre_at[sel], pre_len[sel]
-            head = pl - pj
-            o = exclusive_cumsum(head + keep)
-            t = np.empty(int(o[-1]), np.int32)
-            t[ranges(o[:-1], head)] = toks[ranges(pa + pj, head)]
-            t[ranges(o[:-1] + head, keep)] = tail_tok[ranges(t_off[sel], keep)]
-            need = np.zeros(t.size, bool)
-            need[o[:-1] + head] = True
-            end = q[sel] + np.bincount(
-                np.repeat(np.arange(sel.size), keep),
-                self._tok_nchars[t[ranges(o[:-1] + head, keep)]],
-                sel.size,
-            ).astype(np.int64)
-            seg_len = end - start_c[sel]
-            seg = flat[ranges(sel * n + start_c[sel], seg_len)]
-            return self._encode_rows(seg, exclusive_cumsum(seg_len), (t, need))
-
-        rows_all = np.arange(b)
-        keep = np.minimum(t_len, max(1, _SETTLE_TAIL))
-        t_seg, r_seg = segments(rows_all, keep)
-        seg_at, seg_len = r_seg[:-1], np.diff(r_seg)
-        rest = np.flatnonzero(keep < t_len)
-        if rest.size:
-            ok = self._segment_end_ok(t_seg[r_seg[rest + 1] - 1], tail_tok[t_off[rest] + keep[rest]])
-            again = rest[~ok]
-            if again.size:
-                keep[again] = t_len[again]
-                t3, r3 = segments(again, keep[again])
-                seg_at[again], seg_len[again] = t_seg.size + r3[:-1], np.diff(r3)
-                t_seg = np.concatenate([t_seg, t3])
-        # Each row: its pre ids before the segment, the segment's ids, the zero run's ids after it.
-        pj, rl = start_j, t_len - keep
-        o = exclusive_cumsum(pj + seg_len + rl)
-        out = np.empty(int(o[-1]), np.int32)
-        out[ranges(o[:-1], pj)] = toks[ranges(pre_at, pj)]
-        out[ranges(o[:-1] + pj, seg_len)] = t_seg[ranges(seg_at, seg_len)]
-        out[ranges(o[:-1] + pj + seg_len, rl)] = tail_tok[ranges(t_off + keep, rl)]
-        return out, o[:-1], np.diff(o)
-
-    def _encode_rows(
-        self, flat: np.ndarray, rs: np.ndarray, joined: tuple[np.ndarray, np.ndarray] | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """BPE of the rows `flat[rs[i] : rs[i + 1]]`: (ids back to back, each row's first id [b + 1]).
-        `joined`: (ids, boundaries to check) that the caller already has, instead of the pieces'."""
-        cut, check, word, edge = self._cuts(flat, rs)
-        nonzero = np.append(np.flatnonzero(flat != self.zero), flat.size)
-        if joined is None:
-            starts = np.flatnonzero(cut)
-            lens = np.diff(starts, append=flat.size)
-            entry = self._lookup(flat, nonzero, starts, lens)
-            tl = self._e_len.a[entry]
-            first = exclusive_cumsum(tl)
-            toks = self._tok.a[ranges(self._e_off.a[entry], tl)]
-            need = np.zeros(toks.size, bool)
-            need[first[:-1][check[starts]]] = True
-        else:
-            toks, need = joined
-        idx = np.flatnonzero(need)
-        cpos = None  # token starts in codes, once the rounds go local
-        while idx.size:
-            bad = idx[~self._compatible(toks[idx - 1], toks[idx])]
-            if not bad.size:
-                break
-            # The first round of a block touches windows all over it; later ones (and the few
-            # boundaries of a settled tail split) only a few, so they work near them.
-            if cpos is None and bad.size * _LOCAL_RATIO > toks.size:
-                toks, need = self._repair(flat, nonzero, toks, bad, word, edge)
-                idx = np.flatnonzero(need)
-                continue
-            if cpos is None:
-                cpos = exclusive_cumsum(self._tok_nchars[toks])
-            out = self._repair_near(flat, nonzero, toks, cpos, bad, word, edge)
-            if out is None:  # a window reaches past the search: one round on the whole block
-                toks, need = self._repair(flat, nonzero, toks, bad, word, edge)
-                idx, cpos = np.flatnonzero(need), None
-            else:
-                toks, cpos, idx = out
-        if cpos is None:
-            cpos = exclusive_cumsum(self._tok_nchars[toks])
-        # Row r + 1 starts at the first token that starts a code point at or after rs[r + 1] (a
-        # token holding only the tail of a code point's UTF-8 counts half a code point earlier).
-        at = 2 * cpos[:-1] - ~self._tok_lead[toks]
-        ends = np.searchsorted(at, 2 * rs[1:])
-        return toks, np.concatenate([[0], ends])
-
-    def _repair(self, flat, nonzero, toks, bad, word, edge) -> tuple[np.ndarray, np.ndarray]:
-        """Replace the two tokens at each failing boundary by the BPE of their text, grown to the
-        nearest boundaries where a window may end; return the new tokens and the boundaries to check.
-        Windows that overlap, or touch at a boundary that is not a word boundary, are one window; no
-        window holds a word boundary (those are window ends), so windows never cross words."""
-        nt = toks.size
-        cpos = exclusive_cumsum(self._tok_nchars[toks])  # [nt + 1], the last is the block's end
-        aligned = np.append(self._tok_lead[toks], True)
-        end_at = np.flatnonzero(aligned & edge[cpos])  # boundaries a window may end at (0 and nt too)
-        lo = end_at[np.searchsorted(end_at, bad - 1, side="right") - 1]
-        hi = end_at[np.searchsorted(end_at, bad + 1)]
-        if lo.size > 1:  # bad is sorted, so lo and hi are too
-            touch = lo[1:] == hi[:-1]
-            safe_touch = aligned[lo[1:]] & word[cpos[lo[1:]]]
-            alone = np.append(True, (lo[1:] > hi[:-1]) | (touch & safe_touch))
-            last = np.append(alone[1:], True)
-            lo, hi = lo[alone], hi[last]
-        entry = self._lookup(flat, nonzero, cpos[lo], cpos[hi] - cpos[lo])
-        sl = self._e_len.a[entry]
-        # Output: kept run 0, window 0, kept run 1, window 1, ..., kept run k.
-        keep_at = np.append(0, hi)
-        keep_len = np.append(lo, nt) - keep_at
-        lens = np.empty(2 * lo.size + 1, np.int64)
-        lens[0::2], lens[1::2] = keep_len, sl
-        at = exclusive_cumsum(lens)
-        out = np.empty(int(at[-1]), np.int32)
-        out[ranges(at[:-1][0::2], keep_len)] = toks[ranges(keep_at, keep_len)]
-        out[ranges(at[1:-1:2], sl)] = self._tok.a[ranges(self._e_off.a[entry], sl)]
-        need = np.zeros(out.size + 1, bool)
-        need[at[1:-1:2]] = ~(aligned[lo] & word[cpos[lo]])
-        need[at[2:-1:2]] |= ~(aligned[hi] & word[cpos[hi]])
-        return out, need[:-1]
-
-    def _repair_near(self, flat, nonzero, toks, cpos, bad, word, edge):
-        """`_repair` for a few failing boundaries: the same windows, found by looking at most
-        `_NEAR` tokens away from each and spliced in, so the round costs one copy of the block's
-        tokens instead of several passes over them. Returns (tokens, their starts in codes [nt + 1],
-        boundaries to check), or None where some window end lies farther away."""
-        nt = toks.size
-        lead = self._tok_lead
-
-        def allowed(j):  # boundary j (0..nt) may end a window (as `end_at` in `_repair`)
-            return np.where(j < nt, lead[toks[np.minimum(j, nt - 1)]], True) & edge[cpos[j]]
-
-        steps = np.arange(_NEAR)
-        back = np.maximum(bad[:, None] - 1 - steps, 0)
-        fwd = np.minimum(bad[:, None] + 1 + steps, nt)
-        ok_b, ok_f = allowed(back), allowed(fwd)
-        if not (ok_b.any(axis=1).all() and ok_f.any(axis=1).all()):
-            return None
-        lo = back[np.arange(bad.size), ok_b.argmax(axis=1)]
-        hi = fwd[np.arange(bad.size), ok_f.argmax(axis=1)]
-
-        def aligned_word(j):  # a word boundary at a code point boundary: never checked
-            return np.where(j < nt, lead[toks[np.minimum(j, nt - 1)]], True) & word[cpos[j]]
-
-        if lo.size > 1:  # the same merging of windows as `_repair`
-            touch = lo[1:] == hi[:-1]
-            alone = np.append(True, (lo[1:] > hi[:-1]) | (touch & aligned_word(lo[1:])))
-            last = np.append(alone[1:], True)
-            lo, hi = lo[alone], hi[last]
-        entry = self._lookup(flat, nonzero, cpos[lo], cpos[hi] - cpos[lo])
-        e_off, e_len = self._e_off.a[entry], self._e_len.a[entry]
-        tok_store = self._tok.a
-        keep_at, keep_end = np.append(0, hi).tolist(), np.append(lo, nt).tolist()
-        w_at, w_end = e_off.tolist(), (e_off + e_len).tolist()
-        blank = np.zeros(int(e_len.max()), np.int64)
-        parts, cparts = [toks[: keep_end[0]]], [cpos[: keep_end[0]]]
-        for k in range(lo.size):  # windows and the kept runs after them: views, one copy at the end
-            parts += [tok_store[w_at[k] : w_end[k]], toks[keep_at[k + 1] : keep_end[k + 1]]]
-            cparts += [blank[: w_end[k] - w_at[k]], cpos[keep_at[k + 1] : keep_end[k + 1]]]
-        cparts.append(cpos[nt:])
-        out, ocpos = np.concatenate(parts), np.concatenate(cparts)
-        # New index of each window's first token, and of the token after it; the windows' starts.
-        start = lo + exclusive_cumsum(e_len - (hi - lo))[:-1]
-        end = start + e_len
-        inside = ranges(start, e_len)
-        n_in = self._tok_nchars[out[inside]]
-        before = exclusive_cumsum(n_in)[:-1]
-        ocpos[inside] = np.repeat(cpos[lo] - before[exclusive_cumsum(e_len)[:-1]], e_len) + before
-        check = np.concatenate([start[~aligned_word(lo)], end[~aligned_word(hi) & (end < out.size)]])
-        return out, ocpos, np.unique(check)
-
-    # ---- may a merge cross the cut between a piece ending in token a and one starting with b? ----
-
-    def _compatible(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return self._rules.compatible(a, b)
-
-    def _segment_end_ok(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The check at a settled segment's end (its own method so tests can fail it)."""
-        return self._compatible(a, b)
+        with gc_paused():  # one list per row: faster than slicing one big list (and freeing it)
+            return [out[a:e].tolist() for a, e in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]

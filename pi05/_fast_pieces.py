@@ -15,6 +15,8 @@ from pi05._fast_arrays import Grow, KeyTable, exclusive_cumsum, ranges, text, un
 from pi05._fast_merges import MergeRules, byte_symbols
 
 _APOSTROPHE = ord("'")
+# Code classes of the cut rule (CachedBpe._class_tables): whitespace, letter, number, other, apostrophe.
+NCLASS = 5
 _SPACE = ord(" ")
 # Bits of a piece key that count its leading zeros (longer leads take the string path).
 _LEAD_BITS = 16

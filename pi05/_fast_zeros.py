@@ -21,6 +21,8 @@ How (every step exact; pi05/_fast_bpe.py proves the cut rule):
 
 from __future__ import annotations
 
+import bisect
+import itertools
 from collections.abc import Callable
 
 import numpy as np
@@ -71,6 +73,7 @@ class ZeroRuns:
                 if single[ln]:
                     memo[ln] = [t]
         self._singles = [ln for ln in sorted(single, reverse=True) if single[ln] and ln >= 2]
+        self._neg_singles = [-ln for ln in self._singles]  # ascending, for bisect
         # Splits are tried longest single first, so the rest's first token is rarely longer than the
         # single: only those pairs are checked (a pair left out can only cost a `tokenizers` call).
         first_len = np.array(sorted(self._tokens), np.int64)
@@ -97,9 +100,8 @@ class ZeroRuns:
             if m in memo:
                 stack.pop()
                 continue
-            for ln in self._singles:
-                if ln >= m:
-                    continue
+            # Singles shorter than m, longest first (they are sorted longest first).
+            for ln in itertools.islice(self._singles, bisect.bisect_left(self._neg_singles, -m + 1), None):
                 rest = memo.get(m - ln)
                 if rest is None:
                     stack.append(m - ln)  # come back to m once it is known

@@ -124,10 +124,10 @@ def test_failed_tail_splits_settle_on_segments(long_fitted, monkeypatch, back, t
     none among the last `back` ids) over the first `tail_ids` ids of the zero run; where the
     segment's end fails its check, the row is settled to its end. Each mix gives the tokenizer's
     ids, cold and warm."""
-    from pi05 import _fast_bpe
+    from pi05 import _fast_tails
 
-    monkeypatch.setattr(_fast_bpe, "_SETTLE_BACK", back)
-    monkeypatch.setattr(_fast_bpe, "_SETTLE_TAIL", tail_ids)
+    monkeypatch.setattr(_fast_tails, "_SETTLE_BACK", back)
+    monkeypatch.setattr(_fast_tails, "_SETTLE_TAIL", tail_ids)
     tok = long_fitted
     cache = tok.bpe_cache
     assert cache is not None
@@ -254,10 +254,10 @@ def test_repair_rounds_near_and_whole_agree(long_fitted, wide_fitted, monkeypatc
     round over the whole block where a window end lies farther than `_NEAR` tokens: every mix of
     the two (always near, near with 1-2 tokens of search so the fallback runs, never near) must
     give the tokenizer's ids on rows where most cuts fail, and on smooth chunks."""
-    from pi05 import _fast_bpe
+    from pi05 import _fast_repair
 
-    monkeypatch.setattr(_fast_bpe, "_NEAR", near_tokens)
-    monkeypatch.setattr(_fast_bpe, "_LOCAL_RATIO", local_ratio)
+    monkeypatch.setattr(_fast_repair, "_NEAR", near_tokens)
+    monkeypatch.setattr(_fast_repair, "_LOCAL_RATIO", local_ratio)
     for tok in (long_fitted, wide_fitted):
         zero = -tok.min_token
         near = [c for c in range(max(0, zero - 8), zero + 9) if tok.representable[c]]

@@ -70,18 +70,20 @@ def test_direct_table_markers_are_undone_when_encoding_raises(long_fitted, monke
     assert tok.encode(x) == want
 
 
-def test_id_lists_hold_plain_shared_ints(long_fitted):
-    """The id lists are built from one Python int per id (no int allocated per id): they are plain
-    `int`s, equal to tokenizers' ids, and the same id is the same object in every row."""
-    tok = long_fitted
-    x = _chunks(tok, 7)
-    want = _plain(tok).encode(x)
-    tok.bpe_cache.clear()
-    got = tok.encode(x)
-    assert got == want
-    assert all(type(i) is int for row in got for i in row)
-    first: dict[int, int] = {}
-    for row in got:
-        for i in row:
-            assert first.setdefault(i, id(i)) == id(i)
-    assert max(first) > 256  # ids beyond CPython's small-int cache are shared too
+def test_word_cuts_from_pair_bits_equal_the_pair_table(long_fitted):
+    """`_cuts` reads the word-cut table as the bits of one integer: on codes of every class (and
+    every class pair), its word boundaries equal the table looked up per code pair."""
+    cache = long_fitted.bpe_cache
+    assert cache is not None
+    class5, pair_cut = cache._class_tables()
+    assert pair_cut.any() and not pair_cut.all()
+    rng = np.random.default_rng(0)
+    f = rng.integers(0, cache.max_code + 1, 5000).astype(np.int32)
+    rs = np.array([0, 1700, 3100, 5000])
+    word = cache._cuts(f, rs)[2]
+    want = np.ones(f.size + 1, bool)
+    want[1:-1] = pair_cut[class5[f[:-1]].astype(np.int64) * 5 + class5[f[1:]]]
+    want[rs[:-1]] = True
+    c = class5[f]
+    assert len({(a, b) for a, b in zip(c[:-1].tolist(), c[1:].tolist(), strict=True)}) >= 10
+    np.testing.assert_array_equal(word, want)
