@@ -101,8 +101,9 @@ class CachedBpe(TailSplits):
         r = self._rules
         self._tok_nbytes, self._tok_nchars, self._tok_lead = r.tok_nbytes, r.tok_nchars, r.tok_lead
         if self.reason is None:
-            # The same model without pre-tokenizer (`_encode_words`); the ids are the model's.
-            raw = {**cfg, "pre_tokenizer": None, "post_processor": None, "decoder": None}
+            # The same model, words split at NUL only (`_encode_words`); the ids are the model's.
+            nul = {"type": "Split", "pattern": {"String": "\x00"}, "behavior": "Removed", "invert": False}
+            raw = {**cfg, "pre_tokenizer": nul, "post_processor": None, "decoder": None}
             self._raw = tokenizers.Tokenizer.from_str(json.dumps(raw))
         self._zeros = self._zero_runs(cfg)
         self._classes: np.ndarray | None = None

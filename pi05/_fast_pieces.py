@@ -3,7 +3,7 @@
 Why a module of its own: pi05/_fast_bpe.py cuts code strings and settles the cuts (its docstring says
 why the ids are exact); this is the store it looks pieces up in, and the only place that sends text
 to `tokenizers`. `PieceCache` is a mixin of `CachedBpe`, whose state it uses (`zero`, `max_code`, the
-entry arrays, the tables, `bpe`, the pre-tokenizer-free copy `_raw`, `threads`).
+entry arrays, the tables, `bpe`, the copy `_raw` that splits words at NUL only, `threads`).
 """
 
 from __future__ import annotations
@@ -264,22 +264,24 @@ class PieceCache:
         """Encode pieces that are one pre-tokenizer word each with the tokenizer's own model (a class
         run, or a space + a class run: every class change is a word cut, and so a piece boundary;
         `_piece_kinds` picks them). Their byte-level symbols are made here, vectorised, and handed
-        over pre-tokenized to a copy of the tokenizer without pre-tokenizer, which skips its regex
-        and byte mapping (a third of its time on FAST pieces), in one list per thread. Ids are split
-        back by their byte lengths; any mismatch sends the pieces through the whole tokenizer one
-        by one."""
+        over, NUL-separated, to a copy of the tokenizer whose pre-tokenizer only splits at NUL (no
+        byte-level symbol is NUL), which skips its regex and byte mapping (a third of its time on
+        FAST pieces), in one string per thread: cheaper than a list of words (one Python string
+        each, converted one by one). Ids are split back by their byte lengths; any mismatch sends
+        the pieces through the whole tokenizer one by one."""
         sym = byte_symbols(codes)
-        # One string with a NUL after each piece (no byte-level symbol is NUL), split in C.
         m = nbytes.size
         spaced = np.zeros(sym.size + m, np.uint32)
+        nul = np.cumsum(nbytes + 1) - 1  # a NUL after each piece
         keep = np.ones(sym.size + m, bool)
-        keep[np.cumsum(nbytes + 1) - 1] = False
+        keep[nul] = False
         spaced[keep] = sym
-        words = text(spaced).split("\x00")[:-1]
-        groups = np.array_split(np.arange(len(words)), min(len(words), self.threads))
-        lists = [words[g[0] : g[-1] + 1] for g in groups]
+        joined = text(spaced)
+        groups = np.array_split(np.arange(m), min(m, self.threads))
+        first = [0, *(nul[[g[0] - 1 for g in groups[1:]]] + 1).tolist()]
+        strings = [joined[a:e] for a, e in zip(first, nul[[g[-1] for g in groups]].tolist(), strict=True)]
         ids_out, lens_out = [], []
-        for g, enc in zip(groups, self._raw.encode_batch_fast(lists, is_pretokenized=True), strict=True):
+        for g, enc in zip(groups, self._raw.encode_batch_fast(strings), strict=True):
             ids, ln = self._split_back(
                 _as_array(enc.ids),
                 nbytes[g],

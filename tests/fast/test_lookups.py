@@ -87,3 +87,38 @@ def test_word_cuts_from_pair_bits_equal_the_pair_table(long_fitted):
     c = class5[f]
     assert len({(a, b) for a, b in zip(c[:-1].tolist(), c[1:].tolist(), strict=True)}) >= 10
     np.testing.assert_array_equal(word, want)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_words_reach_the_model_split_at_nul_only(long_fitted, monkeypatch, threads):
+    """Unseen one-word pieces go to the model as NUL-joined strings (one per thread): replayed with
+    the whole-tokenizer fallback disabled, so a wrong split or group boundary cannot hide behind
+    it, each piece's ids equal `tokenizers` on the piece alone."""
+    tok = long_fitted
+    cache = tok.bpe_cache
+    assert cache is not None
+    calls = []
+    real = type(cache)._encode_words
+
+    def spy(self, codes, nbytes, flat, starts, lens):
+        calls.append((codes.copy(), nbytes.copy(), flat.copy(), starts.copy(), lens.copy()))
+        return real(self, codes, nbytes, flat, starts, lens)
+
+    monkeypatch.setattr(type(cache), "_encode_words", spy)
+    cache.clear()
+    tok.encode(_chunks(tok, 8))
+    monkeypatch.undo()
+    assert calls and max(c[1].size for c in calls) > 20
+    threads_before, cache.threads = cache.threads, threads
+    monkeypatch.setattr(cache, "_encode_strings", lambda s: pytest.fail("fell back to whole strings"))
+    try:
+        for codes, nbytes, flat, starts, lens in calls:
+            ids, n_ids = cache._encode_words(codes, nbytes, flat, starts, lens)
+            want = [
+                tok.bpe.encode(np.asarray(flat[s : s + n], "<u4").tobytes().decode("utf-32-le")).ids
+                for s, n in zip(starts.tolist(), lens.tolist(), strict=True)
+            ]
+            assert n_ids.tolist() == [len(w) for w in want]
+            assert ids.tolist() == [i for w in want for i in w]
+    finally:
+        cache.threads = threads_before
