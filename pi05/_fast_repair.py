@@ -71,7 +71,7 @@ class RepairRounds(PieceCache):
             cpos = exclusive_cumsum(self._tok_nchars[toks])
         # Row r + 1 starts at the first token that starts a code point at or after rs[r + 1] (a
         # token holding only the tail of a code point's UTF-8 counts half a code point earlier).
-        at = 2 * cpos[:-1] - ~self._tok_lead[toks]
+        at = 2 * cpos[:-1] - ~np.take(self._tok_lead, toks)  # take: faster on an int32 index
         ends = np.searchsorted(at, 2 * rs[1:])
         return toks, np.concatenate([[0], ends])
 
@@ -82,7 +82,7 @@ class RepairRounds(PieceCache):
         window holds a word boundary (those are window ends), so windows never cross words."""
         nt = toks.size
         cpos = exclusive_cumsum(self._tok_nchars[toks])  # [nt + 1], the last is the block's end
-        aligned = np.append(self._tok_lead[toks], True)
+        aligned = np.append(np.take(self._tok_lead, toks), True)
         end_at = np.flatnonzero(aligned & edge[cpos])  # boundaries a window may end at (0 and nt too)
         lo = end_at[np.searchsorted(end_at, bad - 1, side="right") - 1]
         hi = end_at[np.searchsorted(end_at, bad + 1)]
