@@ -102,7 +102,7 @@ class CachedBpe(TailSplits):
         self._tok_nbytes, self._tok_nchars, self._tok_lead = r.tok_nbytes, r.tok_nchars, r.tok_lead
         if self.reason is None:
             # The same model, words split at NUL only (`_encode_words`); the ids are the model's.
-            nul = {"type": "Split", "pattern": {"String": "\x00"}, "behavior": "Removed", "invert": False}
+            nul = {"type": "CharDelimiterSplit", "delimiter": "\x00"}
             raw = {**cfg, "pre_tokenizer": nul, "post_processor": None, "decoder": None}
             self._raw = tokenizers.Tokenizer.from_str(json.dumps(raw))
         self._zeros = self._zero_runs(cfg)

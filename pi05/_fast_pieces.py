@@ -264,11 +264,11 @@ class PieceCache:
         """Encode pieces that are one pre-tokenizer word each with the tokenizer's own model (a class
         run, or a space + a class run: every class change is a word cut, and so a piece boundary;
         `_piece_kinds` picks them). Their byte-level symbols are made here, vectorised, and handed
-        over, NUL-separated, to a copy of the tokenizer whose pre-tokenizer only splits at NUL (no
-        byte-level symbol is NUL), which skips its regex and byte mapping (a third of its time on
-        FAST pieces), in one string per thread: cheaper than a list of words (one Python string
-        each, converted one by one). Ids are split back by their byte lengths; any mismatch sends
-        the pieces through the whole tokenizer one by one."""
+        over, NUL-separated, to a copy of the tokenizer whose pre-tokenizer only splits at NUL
+        (`CharDelimiterSplit`; no byte-level symbol is NUL), which skips its regex and byte mapping
+        (a third of its time on FAST pieces), in one string per thread: cheaper than a list of words
+        (one Python string each, converted one by one). Ids are split back by their byte lengths;
+        any mismatch sends the pieces through the whole tokenizer one by one."""
         sym = byte_symbols(codes)
         m = nbytes.size
         spaced = np.zeros(sym.size + m, np.uint32)
