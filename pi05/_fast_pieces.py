@@ -112,21 +112,7 @@ class PieceCache:
         """Fill `entry[todo]` through the hash table (packable pieces) or the string dict."""
         starts, lens, lead = starts[todo], lens[todo], lead[todo]
         rest_start, rest_len = rest_start[todo], rest_len[todo]
-        # A fixed layout, whatever the row length: keys of all calls share one table.
-        k1, k2 = 64 // bits, max(0, (64 - _LEAD_BITS) // bits)
-        packable = (rest_len <= k1 + k2) & (lead < (1 << _LEAD_BITS))
-        w1 = np.zeros(starts.size, np.uint64)
-        w2 = lead.astype(np.uint64) << np.uint64(bits * k2)
-        sel = np.flatnonzero(packable & (rest_len > 0))
-        for j in range(k1 + k2):
-            sel = sel[rest_len[sel] > j]
-            if not sel.size:
-                break
-            code = flat[rest_start[sel] + j].astype(np.uint64) + np.uint64(1)
-            if j < k1:
-                w1[sel] |= code << np.uint64(bits * j)
-            else:
-                w2[sel] |= code << np.uint64(bits * (j - k1))
+        w1, w2, packable = self._packed_keys(flat, rest_start, rest_len, lead, bits)
         sub = np.full(starts.size, -1, np.int64)
         pk = np.flatnonzero(packable)
         if pk.size:
@@ -143,6 +129,35 @@ class PieceCache:
         if strs.size:
             sub[strs] = self._lookup_strings(flat, nonzero, starts[strs], lens[strs])
         entry[todo] = sub
+
+    @staticmethod
+    def _packed_keys(flat, rest_start, rest_len, lead, bits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact keys (w1, w2) of pieces (lead zeros, then the rest `flat[rest_start : + rest_len]`)
+        and which pieces are packable: rest codes + 1 at `bits` each, the first 64 // bits in w1,
+        the next in w2 below the lead count (`_LEAD_BITS`). A fixed layout, whatever the row
+        length: keys of all calls share one table."""
+        k1, k2 = 64 // bits, max(0, (64 - _LEAD_BITS) // bits)
+        packable = (rest_len <= k1 + k2) & (lead < (1 << _LEAD_BITS))
+        w1 = np.zeros(rest_len.size, np.uint64)
+        w2 = lead.astype(np.uint64) << np.uint64(bits * k2)
+        sel = np.flatnonzero(packable & (rest_len > 0))
+        # The pieces by rest length (a radix sort of small ints): those with more than j codes are a
+        # suffix, so round j packs code j of contiguous slices, without filtering or scattering.
+        order = sel[np.argsort(rest_len[sel].astype(np.uint8), kind="stable")]
+        r_start = rest_start[order]
+        more = np.searchsorted(rest_len[order], np.arange(k1 + k2), side="right").tolist()
+        s1, s2 = np.zeros(order.size, np.uint64), np.zeros(order.size, np.uint64)
+        for j, f in enumerate(more):
+            if f == order.size:
+                break
+            code = flat[r_start[f:] + j].astype(np.uint64) + np.uint64(1)
+            if j < k1:
+                s1[f:] |= code << np.uint64(bits * j)
+            else:
+                s2[f:] |= code << np.uint64(bits * (j - k1))
+        w1[order] = s1
+        w2[order] |= s2
+        return w1, w2, packable
 
     def _lookup_strings(self, flat, nonzero, starts, lens) -> np.ndarray:
         """Entries of pieces too long to pack, keyed by their text; a piece ending in a long zero run

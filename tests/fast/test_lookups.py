@@ -122,3 +122,30 @@ def test_words_reach_the_model_split_at_nul_only(long_fitted, monkeypatch, threa
             assert ids.tolist() == [i for w in want for i in w]
     finally:
         cache.threads = threads_before
+
+
+@pytest.mark.parametrize("bits", [2, 7, 11])
+def test_packed_keys_equal_the_per_piece_layout(bits):
+    """The hash table's keys, packed round by round on pieces sorted by rest length, equal the
+    layout written out per piece: rest code i + 1 at bits * i of w1 (then of w2, below the lead)."""
+    from pi05._fast_pieces import _LEAD_BITS, PieceCache
+
+    rng = np.random.default_rng(bits)
+    k1, k2 = 64 // bits, (64 - _LEAD_BITS) // bits
+    flat = rng.integers(0, (1 << bits) - 1, 4000).astype(np.int32)
+    m = 600
+    rest_len = rng.integers(0, k1 + k2 + 3, m)
+    rest_start = rng.integers(0, flat.size - rest_len.max(), m)
+    lead = rng.integers(0, 40, m)
+    lead[:5] = 1 << _LEAD_BITS  # too long a lead: not packable
+    w1, w2, packable = PieceCache._packed_keys(flat, rest_start, rest_len, lead, bits)
+    assert packable.any() and not packable.all()
+    for i in np.flatnonzero(packable).tolist():
+        a, b = 0, int(lead[i]) << (bits * k2)
+        for j, c in enumerate(flat[rest_start[i] : rest_start[i] + rest_len[i]].tolist()):
+            if j < k1:
+                a |= (c + 1) << (bits * j)
+            else:
+                b |= (c + 1) << (bits * (j - k1))
+        assert (int(w1[i]), int(w2[i])) == (a, b), i
+    assert (packable == ((rest_len <= k1 + k2) & (lead < (1 << _LEAD_BITS)))).all()
