@@ -56,8 +56,8 @@ def pick_item(subtask: str) -> str | None:
 
 def subtask_text(task: Task, kind: int, item: int, layout, item_xy=None) -> str:
     """Host-side text of a subtask label (`layout` fields as numpy, one episode). With
-    `task.config.subtask_where`, a pick also names the slot of the item at `item_xy` (its base-frame
-    position now)."""
+    `task.config.subtask_where`, a pick also names the slot of the item at `item_xy` (base frame; the
+    demos pass where the item started the episode)."""
     desc = task.describe(layout.item_category[item], layout.item_colour[item])
     goal = {"dishes_in_sink": "sink", "language_following": "sink", "items_in_drawer": "drawer"}
     pick = f"{PICK_TEXT}{desc}"
