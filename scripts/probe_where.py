@@ -6,7 +6,8 @@ RUN_DIR is a `pi05 run` directory made with `Preset.subtask_where` (its WD items
 red cup?" -> "back left"). This trains the run's model from scratch on its WD data only (captions, VQA,
 boxes and the "where" questions; text loss, no actions) for N steps, optionally with N extra rendered
 `language_following` scenes (`experiment_data.scene_web_items`), then asks "where is ...?" about
-every uniquely named item of `--test` unseen evaluation scenes, decoding greedily. It prints the share
+every uniquely named item of `--test` unseen evaluation scenes, decoding greedily (`--distinct-colours`:
+extra and test scenes with every item a different colour). It prints the share
 right, against always giving the most common answer (the 3 x 3 slots are not equally likely), and
 writes `OUT_DIR/probe_where.json`. It isolates the binding the main job's language following needs
 (a name in the prompt to a few pixels of the image) from the actions.
@@ -31,6 +32,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--wd-scenes", type=int, default=0)
     ap.add_argument("--test", type=int, default=64)
+    ap.add_argument(
+        "--distinct-colours",
+        action="store_true",
+        help="extra and test scenes with every item a different colour (TaskConfig.distinct_colours)",
+    )
     a = ap.parse_args()
 
     from probe_vqa import ask  # scripts/ is on sys.path when run as a script
@@ -46,7 +52,8 @@ def main() -> None:
 
     fast = fast_mod.load(a.run / "tokenizers/fast")
     data_dir = a.run / "data"
-    lf = p.make_task("language_following")
+    extra_cfg = {"distinct_colours": True} if a.distinct_colours else {}
+    lf = p.make_task("language_following", **extra_cfg)
     if a.wd_scenes:
         # The run's data linked into OUT_DIR/data, plus the extra scenes' WD as one more "task" (whose
         # robot episodes, never read by a WD-only stage, are language_following's).
@@ -78,7 +85,7 @@ def main() -> None:
     train_s = time.perf_counter() - t0
     model = experiment_train.load_model(p, a.out / "train")
     layout = experiment_train.prompt_layout(p)
-    test_task = p.make_task("language_following", split=p.eval_split)
+    test_task = p.make_task("language_following", split=p.eval_split, **extra_cfg)
     items = experiment_data.scene_web_items(test_task, a.test, seed=99, size=p.image_size, where="test")
     items = [it for it in items if it["prompt"].startswith("where is")]
     answers = ask(model, layout, items)
@@ -89,6 +96,7 @@ def main() -> None:
         "run": str(a.run),
         "steps": a.steps,
         "wd_scenes": a.wd_scenes,
+        "distinct_colours": a.distinct_colours,
         "train_s": round(train_s, 1),
         "questions": len(items),
         "right": right,
