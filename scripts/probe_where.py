@@ -32,6 +32,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--wd-scenes", type=int, default=0)
     ap.add_argument("--test", type=int, default=64)
+    ap.add_argument("--model", default="{}", help="ModelSize overrides as JSON, e.g. '{\"depth\": 4}'")
     ap.add_argument(
         "--distinct-colours",
         action="store_true",
@@ -44,6 +45,7 @@ def main() -> None:
     from recipes.experiment import Preset
 
     p = Preset.from_dict(json.loads((a.run / "preset.json").read_text()))
+    p = dataclasses.replace(p, model=dataclasses.replace(p.model, **json.loads(a.model)))
     if not p.subtask_where:
         raise SystemExit(f"{a.run}: its preset has no subtask_where, so its WD has no 'where' questions")
     meta = json.loads((a.run / "data/meta.json").read_text())
@@ -97,6 +99,7 @@ def main() -> None:
         "steps": a.steps,
         "wd_scenes": a.wd_scenes,
         "distinct_colours": a.distinct_colours,
+        "model": dataclasses.asdict(p.model),
         "train_s": round(train_s, 1),
         "questions": len(items),
         "right": right,
