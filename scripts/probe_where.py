@@ -55,8 +55,8 @@ def main() -> None:
     fast = fast_mod.load(a.run / "tokenizers/fast")
     data_dir = a.run / "data"
     extra_cfg = {"distinct_colours": True} if a.distinct_colours else {}
-    lf = p.make_task("language_following", **extra_cfg)
     if a.wd_scenes:
+        lf = p.make_task("language_following", **extra_cfg)
         # The run's data linked into OUT_DIR/data, plus the extra scenes' WD as one more "task" (whose
         # robot episodes, never read by a WD-only stage, are language_following's).
         data_dir = a.out / "data"

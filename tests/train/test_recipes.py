@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from pi05.train.filters import reinit
 from recipes import stages
-from recipes.train import Args, reinit, run
+from recipes.train import Args, run
 
 
 def test_stage_recipes_differ_as_the_paper_says():
