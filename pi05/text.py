@@ -27,8 +27,16 @@ DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "text_tokenizer.mod
 class TextTokenizer:
     """SentencePiece tokenizer with PaliGemma's conventions (BOS / EOS added on request)."""
 
+    # Loaders encode the same prompts, subtasks and separators for every example: up to this many
+    # distinct strings keep their ids (a dict lookup instead of a SentencePiece call).
+    memo_size = 100_000
+
     def __init__(self, processor: sentencepiece.SentencePieceProcessor):
         self.sp = processor
+        # fixed for a processor; read once (each SentencePiece call costs ~50 µs from Python)
+        sp = processor
+        self._special = (max(sp.pad_id(), 0), sp.bos_id(), sp.eos_id(), sp.unk_id())
+        self._memo: dict[str, tuple[int, ...]] = {}
 
     @classmethod
     def from_file(cls, path: str | Path) -> TextTokenizer:
@@ -50,23 +58,30 @@ class TextTokenizer:
     @property
     def pad_id(self) -> int:
         # PaliGemma pads with 0; models trained without a pad piece report -1, and 0 is what openpi uses.
-        return max(self.sp.pad_id(), 0)
+        return self._special[0]
 
     @property
     def bos_id(self) -> int:
-        return self.sp.bos_id()
+        return self._special[1]
 
     @property
     def eos_id(self) -> int:
-        return self.sp.eos_id()
+        return self._special[2]
 
     @property
     def unk_id(self) -> int:
-        return self.sp.unk_id()
+        return self._special[3]
 
     def encode(self, text: str, *, add_bos: bool = False, add_eos: bool = False) -> list[int]:
         """Token ids of `text`, with BOS / EOS if asked (and if the model has them)."""
-        ids = self.sp.encode(text)
+        if not isinstance(text, str):
+            raise TypeError(f"encode: text must be a str, got {type(text).__name__}")
+        memo = self._memo.get(text)
+        if memo is None:
+            memo = tuple(self.sp.encode(text))
+            if len(self._memo) < self.memo_size:
+                self._memo[text] = memo
+        ids = list(memo)
         if add_bos:
             if self.bos_id < 0:
                 raise ValueError("encode(add_bos=True): this SentencePiece model has no BOS piece")

@@ -420,7 +420,11 @@ def run(
         if not v.train or v.train_id is not None:
             continue
         prev = None
+    from pi05.fast_memo import MemoFast
+
         for i, stage_name in enumerate(v.train):
+    # one memo for every stage and variant: the loaders encode each drawn chunk again otherwise
+    train_fast = MemoFast(fast)
             st = _stage_for(v, stage_name, p)
             steps = p.pretrain_steps if stage_name == "pretrain" else p.posttrain_steps
             if len(v.train) == 1:
@@ -438,7 +442,7 @@ def run(
                 data_dir=run_dir / "data",
                 data_meta=meta,
                 stats=stats,
-                fast=fast,
+                fast=train_fast,
                 steps=steps,
                 init_from=prev if i else None,
                 progress=progress,

@@ -151,6 +151,7 @@ def train_stage(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train one stage into ``out_dir`` (resumes from its checkpoints); writes model.eqx and summary.json."""
+    from pi05.fast_memo import MemoFast
     from pi05.train import LoopConfig, OptimConfig, TrainConfig, Trainer, fit
     from pi05.train.filters import reinit
     from pi05.train.losses import vla_loss
@@ -210,7 +211,10 @@ def train_stage(
         "drawn": loader.state()["drawn_fraction"],
         "resumed_from": result.resumed_from,
     }
+        "data_wait_frac": hist[-1].get("data_wait_frac") if hist else None,
     done.write_text(json.dumps(summary, indent=1, default=str))
+    if isinstance(fast, MemoFast):
+        summary["fast_memo"] = fast.stats()
     return summary
 
 

@@ -77,3 +77,25 @@ def test_shipped_tokenizer_rebuilds_identically(tmp_path):
     corpus, model = mod.build(tmp_path)
     assert model.read_bytes() == text.DEFAULT_MODEL.read_bytes()
     assert corpus.read_bytes() == (text.DEFAULT_MODEL.parent / "text_corpus.txt").read_bytes()
+
+
+def test_encode_memo_equals_sentencepiece_and_is_not_aliased():
+    tok = text.TextTokenizer.from_file(text.DEFAULT_MODEL)
+    tok.memo_size = 3
+    words = ["pick up the red cup", "|", "open the drawer", "Task: put", "pick up the red cup", "0 12 255"]
+    for _ in range(2):
+        for w in words:
+            assert tok.encode(w) == list(tok.sp.encode(w))
+            assert tok.encode(w, add_bos=True, add_eos=True) == [tok.bos_id, *tok.sp.encode(w), tok.eos_id]
+    assert len(tok._memo) == 3  # capped: later strings are encoded, not stored
+    ids = tok.encode("|")
+    ids.append(-1)
+    assert tok.encode("|") == list(tok.sp.encode("|"))
+    assert (tok.pad_id, tok.bos_id, tok.eos_id, tok.unk_id) == (
+        max(tok.sp.pad_id(), 0),
+        tok.sp.bos_id(),
+        tok.sp.eos_id(),
+        tok.sp.unk_id(),
+    )
+    with pytest.raises(TypeError, match="str"):
+        tok.encode(["a", "b"])

@@ -101,8 +101,16 @@ def fit(
         ckpt.save(step, state, meta={**(meta or {}), "loader": loader.state(), "step": step}, assets=assets)
 
     t0, n0, examples = time.perf_counter(), start, 0
+    waited = 0.0  # seconds spent waiting for the loader: an input-bound run shows it near wall_s
+    batches = loader.iterate(start)
     try:
-        for step, batch in loader.iterate(start):
+        while True:
+            tw = time.perf_counter()
+            got = next(batches, None)
+            waited += time.perf_counter() - tw
+            if got is None:
+                break
+            step, batch = got
             if step >= config.steps:
                 break
             examples += int(jax.tree.leaves(batch)[0].shape[0])
@@ -114,13 +122,18 @@ def fit(
                     raise FloatingPointError(f"step {step}: loss is {rec['loss']}; stopping (metrics {rec})")
                 dt = time.perf_counter() - t0
                 rec.update(step=step, examples_per_s=examples / max(dt, 1e-9), wall_s=dt)
+                rec.update(data_wait_s=waited, data_wait_frac=waited / max(dt, 1e-9))
                 rec.update({f"drawn/{k}": v for k, v in loader.state().get("drawn_fraction", {}).items()})
                 if jax.process_index() == 0:
                     writer.write(rec)
                 if bar is not None:
                     bar.update(done - n0)
                     n0 = done
-                    bar.set_postfix(loss=f"{rec['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
+                    bar.set_postfix(
+                        loss=f"{rec['loss']:.4f}",
+                        ex_s=f"{rec['examples_per_s']:.1f}",
+                        data=f"{rec['data_wait_frac']:.0%}",
+                    )
                 if on_step is not None:
                     on_step(step, rec)
             if done % config.save_every == 0 or done == config.steps:
@@ -128,6 +141,9 @@ def fit(
             if done >= config.steps:
                 break  # without pulling (and counting) one batch too many
     finally:
+        close = getattr(batches, "close", None)
+        if close is not None:
+            close()  # stop the loader's prefetch threads now, not at garbage collection
         if bar is not None:
             bar.close()
         ckpt.wait()

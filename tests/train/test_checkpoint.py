@@ -107,3 +107,28 @@ def test_restore_from_empty_directory_raises(tmp_path):
     trainer = Trainer(Tiny(jr.key(0)), loss_fn, TrainConfig(optim=OPT))
     with pytest.raises(FileNotFoundError, match="no finalised checkpoint"):
         Checkpointer(tmp_path).restore(trainer.abstract_state())
+
+
+def test_logged_data_wait_shows_an_input_bound_run_and_the_loader_is_closed(tmp_path):
+    import time
+
+    closed = []
+
+    class SlowLoader(Loader):
+        def iterate(self, start):
+            try:
+                for step, batch in super().iterate(start):
+                    time.sleep(0.05)  # far slower than the tiny model's step
+                    yield step, batch
+            finally:
+                closed.append(True)
+
+    cfg = dict(steps=6, log_every=3, save_every=100, progress=False, plot=False, async_save=False)
+    trainer = Trainer(Tiny(jr.key(0)), loss_fn, TrainConfig(optim=OPT, seed=3))
+    fit(trainer, Loader(), LoopConfig(out_dir=str(tmp_path / "fast"), **cfg))  # compiles the step
+    res = fit(trainer, SlowLoader(), LoopConfig(out_dir=str(tmp_path / "slow"), **cfg))
+    last = res.history[-1]
+    assert 0.3 <= last["data_wait_s"] <= last["wall_s"] and last["data_wait_frac"] > 0.5, last
+    fast = read_jsonl(tmp_path / "fast" / "metrics.jsonl")[-1]
+    assert fast["data_wait_frac"] < last["data_wait_frac"]
+    assert closed == [True]  # fit stops the loader's generator itself

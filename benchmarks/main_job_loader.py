@@ -1,0 +1,116 @@
+"""The main job's training loader: ms per batch of a finished run's data, with and without the FAST memo.
+
+    python benchmarks/main_job_loader.py RUN_DIR [--preset small] [--stage posttrain] [--batches 80]
+
+RUN_DIR is a `pi05 run` directory with ``data/`` and ``tokenizers/`` (any preset's; the loader is built
+with ``--preset``'s batch size and layout, as `recipes.experiment_train.train_stage` builds it). Each mode
+times ``mixture.batch(step)`` (the per-example transforms + collate that the loader's worker threads run)
+on one thread, first and last quarter of the batches separately: the first quarter shows a cold memo,
+the last a warm one. Modes:
+
+- ``plain``: the FAST tokenizer as loaded (one ~1.5 ms `encode` call per robot example);
+- ``memo``: `pi05.fast_memo.MemoFast`, what the main job uses (one memo for all stages).
+
+A small run directory (e.g. one made with ``--data-scale 0.01``) has few distinct chunks, so its memo
+warms fast: the warm figure is what a long run reaches once every frame has been drawn once. Writes
+``benchmarks/results/main_job_loader<tag>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout as a script too
+from benchmarks.common import RESULTS
+
+
+def time_batches(mixture, n: int) -> list[float]:
+    mixture.batch(0)  # episode cache, first-call costs
+    out = []
+    for i in range(1, n + 1):
+        t0 = time.perf_counter()
+        mixture.batch(i)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--stage", default="posttrain", choices=["pretrain", "posttrain"])
+    ap.add_argument("--batches", type=int, default=80)
+    ap.add_argument("--modes", default="plain,memo")
+    ap.add_argument("--tag", default="")
+    args = ap.parse_args(argv)
+    if args.batches < 4:
+        raise SystemExit(f"--batches: expected >= 4, got {args.batches}")
+    from pi05 import fast as fast_mod
+    from recipes import experiment, experiment_data, experiment_train
+
+    p = experiment.preset(args.preset)
+    meta = json.loads((args.run / "data" / "meta.json").read_text())
+    stats = json.loads((args.run / "tokenizers" / "stats.json").read_text())
+    fast = fast_mod.load(args.run / "tokenizers" / "fast")
+    st = experiment._stage_for(experiment.variant("pi05"), args.stage, p)
+    cfg = experiment_train.model_config(p)
+    layout = experiment_train.prompt_layout(p)
+    srcs = experiment_data.sources(
+        args.run / "data",
+        meta,
+        horizon=cfg.action_horizon,
+        kinds=st.kinds,
+        weights=dict(st.weights),
+        opening_share=p.opening_share,
+        **({"task_weights": p.task_weights} if hasattr(p, "task_weights") else {}),
+    )
+    results = {}
+    q = args.batches // 4
+    for mode in args.modes.split(","):
+        if mode not in ("plain", "memo"):
+            raise SystemExit(f"--modes: expected plain and / or memo, got {mode!r}")
+        if mode == "memo":
+            from pi05.fast_memo import MemoFast
+
+            tok = MemoFast(fast)
+        else:
+            tok = fast
+        mix = experiment_train.make_loader(p, srcs, cfg, layout, stats, tok, st, seed=0).mixture
+        ts = time_batches(mix, args.batches)
+        results[mode] = {
+            "ms_per_batch_first_quarter": 1e3 * sum(ts[:q]) / q,
+            "ms_per_batch_last_quarter": 1e3 * sum(ts[-q:]) / q,
+            **({"memo": tok.stats()} if mode == "memo" else {}),
+        }
+        r = results[mode]
+        print(
+            f"{mode:>5}: first {q} batches {r['ms_per_batch_first_quarter']:.1f} ms/batch, "
+            f"last {q} {r['ms_per_batch_last_quarter']:.1f} ms/batch {r.get('memo', '')}"
+        )
+    import os
+    import platform
+
+    out = {
+        "benchmark": "main_job_loader",
+        "command": " ".join(["python benchmarks/main_job_loader.py", *(argv if argv is not None else sys.argv[1:])]),
+        "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "run": str(args.run),
+        "preset": args.preset,
+        "stage": args.stage,
+        "batch_size": p.batch_size,
+        "batches": args.batches,
+        "results": results,
+    }
+    path = RESULTS / f"main_job_loader{args.tag}.json"
+    path.write_text(json.dumps(out, indent=1))
+    print(f"wrote {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
