@@ -94,9 +94,10 @@ def main(argv: list[str] | None = None) -> dict:
     import os
     import platform
 
+    command = " ".join(["python benchmarks/main_job_loader.py", *(sys.argv[1:] if argv is None else argv)])
     out = {
         "benchmark": "main_job_loader",
-        "command": " ".join(["python benchmarks/main_job_loader.py", *(argv if argv is not None else sys.argv[1:])]),
+        "command": command,
         "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, Python {platform.python_version()}",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "run": str(args.run),
