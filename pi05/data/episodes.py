@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import threading
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -194,6 +195,74 @@ class EpisodeDir:
         return validate(
             ep, cameras=self.cameras, state_dim=self.meta["state_dim"], action_dim=self.meta["action_dim"]
         )
+
+
+class EpisodeCache:
+    """Loaded episodes kept in memory up to ``max_bytes`` (arrays' sizes), shared by `CachedEpisodes`.
+
+    Reading an episode file costs ~3 ms (`EpisodeDir`: open, read, validate). A training mixture draws
+    each example from a random episode, so with more episodes than a per-source cache holds nearly every
+    example paid that (the `small` main job: 2 500 episode files, a 64-episode cache per source). Robot
+    data at 32 px is small (the whole `small` dataset is ~0.7 GB), so one cache for all the sources of a
+    run keeps all of it; past ``max_bytes`` new episodes are read, not kept. Thread-safe.
+    """
+
+    def __init__(self, max_bytes: int = 8 << 30):
+        if max_bytes < 0:
+            raise ValueError(f"EpisodeCache.max_bytes: expected >= 0, got {max_bytes}")
+        self.max_bytes, self.bytes = max_bytes, 0
+        self._items: dict[tuple[Any, int], Episode] = {}
+        self._owners: dict[Any, Any] = {}  # key -> episodes: an id key is never reused while we live
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def key(self, episodes: Any) -> Any:
+        """The cache key of a sequence of episodes: its folder (`EpisodeDir.root`), else its identity."""
+        root = getattr(episodes, "root", None)
+        k = ("dir", str(Path(root).resolve())) if root is not None else ("id", id(episodes))
+        with self._lock:
+            self._owners.setdefault(k, episodes)
+        return k
+
+    def get(self, owner: Any, i: int, load: Any) -> Episode:
+        ep = self._items.get((owner, i))
+        if ep is not None:
+            self.hits += 1
+            return ep
+        self.misses += 1
+        ep = load(i)
+        size = sum(a.nbytes for a in ep.images.values()) + ep.state.nbytes + ep.actions.nbytes
+        with self._lock:
+            if (owner, i) not in self._items and self.bytes + size <= self.max_bytes:
+                self._items[(owner, i)] = ep
+                self.bytes += size
+        return ep
+
+    def stats(self) -> dict[str, int]:
+        return {"hits": self.hits, "misses": self.misses, "episodes": len(self._items), "bytes": self.bytes}
+
+
+class CachedEpisodes:
+    """A sequence of episodes (an `EpisodeDir`, a list, a LeRobot reader) read through an `EpisodeCache`.
+
+    The robot and the HL source of one folder, and the sources of every stage, share the loaded episodes
+    (the key is the folder) instead of each reading and holding its own copy.
+    """
+
+    def __init__(self, episodes: Any, cache: EpisodeCache):
+        self.episodes, self.cache = episodes, cache
+        self.lengths = getattr(episodes, "lengths", None)
+        # one folder, one key: the sources of later stages (new objects) find what earlier ones loaded
+        self._key = cache.key(episodes)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __getitem__(self, i: int) -> Episode:
+        n = len(self.episodes)
+        if not -n <= i < n:
+            raise IndexError(f"CachedEpisodes: index {i} out of range for {n} episodes")
+        return self.cache.get(self._key, int(i) % n, self.episodes.__getitem__)
 
 
 def chunk_actions(actions: np.ndarray, t: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
