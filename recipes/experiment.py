@@ -93,6 +93,9 @@ class Preset:
     max_subtask_tokens: int = 12
     batch_size: int = 32
     weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight per kind, override
+    # Per-task factor on the mixture weights of that task's robot, HL and VI sources (openings too): a
+    # task with few demos (the drawer, the TIAGo) can get its share back without changing the kinds'.
+    task_weights: dict[str, float] = dataclasses.field(default_factory=dict)
     pretrain_steps: int = 200
     posttrain_steps: int = 700
     lr: float = 1e-3
@@ -121,7 +124,10 @@ class Preset:
                 f"Preset.subtask_where: expected static-arm (ME / CE) tasks of Preset.tasks, whose items sit "
                 f"in the counter slots, got {bad_where}"
             )
-        for field in ("openings", "wd_scenes"):
+        bad_tw = {t: w for t, w in self.task_weights.items() if not w > 0}
+        if bad_tw:
+            raise ValueError(f"Preset.task_weights: expected factors > 0, got {bad_tw}")
+        for field in ("openings", "wd_scenes", "task_weights"):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
                 raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
@@ -194,9 +200,12 @@ PRESETS = {
     "tiny": Preset(
         name="tiny",
         tasks=_ALL,
-        # Both Panda tasks with a named item are evaluated; the drawer (CE) and the mobile TIAGo (MM)
-        # stay in the training mixture with few demos, down-weighted (evaluating laundry costs 260 steps).
-        eval_tasks=("dishes_in_sink", "language_following"),
+        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have few demos and low
+        # weights, and neither beats random here (README "main job": more drawer data makes the drawer
+        # beat random but costs language following). The drawer's episodes stop at 120 control steps
+        # (the expert needs at most 104), which keeps the run under 15 minutes.
+        eval_tasks=tuple(t for t, _ in _ALL),
+        eval_horizon={"items_in_drawer": 120},
         demos=12,
         task_demos={"dishes_in_sink": 64, "language_following": 64},
         # A from-scratch ViT needs many scenes to localise items (64 demo scenes: it memorises them):
@@ -410,8 +419,14 @@ def run(
             run_dir / "data", meta, tok_dir, horizon=p.action_horizon, fast_vocab=p.fast_vocab
         )
     from pi05 import fast as fast_mod
+    from pi05.data.episodes import EpisodeCache
+    from pi05.fast_memo import MemoFast
 
     fast = fast_mod.load(tok_dir / "fast")
+    # One FAST memo and one episode cache for every stage and variant: the loaders would otherwise
+    # encode each drawn chunk again and re-read most episode files for every example.
+    train_fast = MemoFast(fast)
+    episode_cache = EpisodeCache()
     timer.record("2 stats + FAST", time.perf_counter() - t0)
 
     # 3. training --------------------------------------------------------------------------------
@@ -420,11 +435,7 @@ def run(
         if not v.train or v.train_id is not None:
             continue
         prev = None
-    from pi05.fast_memo import MemoFast
-
         for i, stage_name in enumerate(v.train):
-    # one memo for every stage and variant: the loaders encode each drawn chunk again otherwise
-    train_fast = MemoFast(fast)
             st = _stage_for(v, stage_name, p)
             steps = p.pretrain_steps if stage_name == "pretrain" else p.posttrain_steps
             if len(v.train) == 1:
@@ -446,6 +457,7 @@ def run(
                 steps=steps,
                 init_from=prev if i else None,
                 progress=progress,
+                episode_cache=episode_cache,
             )
             fin = summary.get("final", {})
             timer.record(

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from pi05.data import EpisodeDir, RobotDataset, Source, TextImageDataset, write_episodes
-from pi05.data.episodes import Episode, chunk_actions
+from pi05.data.episodes import CachedEpisodes, Episode, EpisodeCache, chunk_actions
 
 ROBOT_KINDS = ("ME", "CE", "MM")
 
@@ -355,16 +355,31 @@ def sources(
     kinds: Sequence[str],
     weights: dict[str, float],
     opening_share: float = 0.5,
+    task_weights: dict[str, float] | None = None,
+    episode_cache: EpisodeCache | None = None,
 ) -> list[Source]:
     """The mixture's sources for the kinds a stage trains on (one per task and kind; a task's episode
-    openings, if any, are one more robot and HL source at `opening_share` of the demos' weight)."""
+    openings, if any, are one more robot and HL source at `opening_share` of the demos' weight).
+    `task_weights` multiplies the weights of a task's robot, HL and VI sources (default 1; WD keeps its
+    share)."""
     out: list[Source] = []
     for task_name, info in meta["tasks"].items():
         rel = info_relative_dims(info)
         kind = info["kind"]
-        robot = lambda d, target=None, name="", lengths=None, rel=rel: ChunkRelative(
-            RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths), rel
-        )
+        tw = (task_weights or {}).get(task_name, 1.0)
+
+        def robot(d, target=None, name="", lengths=None, rel=rel):
+            if episode_cache is None:
+                return ChunkRelative(
+                    RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths), rel
+                )
+            # Loaded episodes stay in the run's shared cache (within its byte budget): the source's own
+            # cache of 64 episodes alone re-read an episode file (~3 ms) for most examples of the
+            # small preset's 2 500 episodes.
+            d = CachedEpisodes(d, episode_cache)
+            ds = RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths)
+            return ChunkRelative(ds, rel)
+
         dirs = [(EpisodeDir(data_dir / f"{kind}-{task_name}"), "", 1.0, None)]
         if info.get("openings"):
             o = EpisodeDir(data_dir / f"{kind}-{task_name}-open")
@@ -376,7 +391,7 @@ def sources(
                     Source(
                         kind=kind,
                         name=f"{kind}-{task_name}{tag}",
-                        weight=weights[kind] * share,
+                        weight=weights[kind] * share * tw,
                         dataset=robot(d, name=f"{kind}-{task_name}{tag}", lengths=lengths),
                     )
                 )
@@ -385,7 +400,7 @@ def sources(
                     Source(
                         kind="HL",
                         name=f"HL-{task_name}{tag}",
-                        weight=weights["HL"] * share,
+                        weight=weights["HL"] * share * tw,
                         dataset=robot(d, target="subtask", name=f"HL-{task_name}{tag}", lengths=lengths),
                     )
                 )
@@ -395,7 +410,7 @@ def sources(
                 Source(
                     kind="VI",
                     name=f"VI-{task_name}",
-                    weight=weights["VI"],
+                    weight=weights["VI"] * tw,
                     dataset=robot(vi, name=f"VI-{task_name}"),
                 )
             )

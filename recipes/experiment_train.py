@@ -149,8 +149,12 @@ def train_stage(
     steps: int,
     init_from: Path | None = None,
     progress: bool = True,
+    episode_cache=None,
 ) -> dict[str, Any]:
-    """Train one stage into ``out_dir`` (resumes from its checkpoints); writes model.eqx and summary.json."""
+    """Train one stage into ``out_dir`` (resumes from its checkpoints); writes model.eqx and summary.json.
+
+    ``episode_cache`` (a `pi05.data.episodes.EpisodeCache`) keeps the loaded episodes of every stage
+    that shares it; without one each source keeps its last 64."""
     from pi05.fast_memo import MemoFast
     from pi05.train import LoopConfig, OptimConfig, TrainConfig, Trainer, fit
     from pi05.train.filters import reinit
@@ -169,6 +173,8 @@ def train_stage(
         kinds=stage.kinds,
         weights=dict(stage.weights),
         opening_share=preset.opening_share,
+        task_weights=preset.task_weights,
+        episode_cache=episode_cache,
     )
     loader = make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed)
     key = jr.key(preset.seed)
@@ -210,11 +216,13 @@ def train_stage(
         "wall_s": hist[-1].get("wall_s") if hist else None,
         "drawn": loader.state()["drawn_fraction"],
         "resumed_from": result.resumed_from,
-    }
         "data_wait_frac": hist[-1].get("data_wait_frac") if hist else None,
-    done.write_text(json.dumps(summary, indent=1, default=str))
+    }
     if isinstance(fast, MemoFast):
         summary["fast_memo"] = fast.stats()
+    if episode_cache is not None:
+        summary["episode_cache"] = episode_cache.stats()
+    done.write_text(json.dumps(summary, indent=1, default=str))
     return summary
 
 

@@ -25,6 +25,7 @@ def short_run(tmp_path_factory):
         demos=2,
         task_demos={},
         openings={"dishes_in_sink": 2},
+        task_weights={"laundry_in_basket": 2.0},
         opening_steps=3,
         eval_episodes=2,
         pretrain_steps=2,
@@ -61,6 +62,17 @@ def test_main_job_writes_every_stage(short_run):
     )
     by_name = {s.name: s for s in srcs}
     assert by_name["ME-dishes_in_sink-open"].weight == 1.0 and by_name["HL-dishes_in_sink-open"].weight == 0.5
+    tw = experiment_data.sources(
+        out / "data",
+        meta,
+        horizon=_p.action_horizon,
+        kinds=("MM", "HL", "WD"),
+        weights={"MM": 2.0, "HL": 1.0, "WD": 1.0},
+        task_weights={"laundry_in_basket": 3.0},
+    )
+    tw_by_name = {s.name: s.weight for s in tw}
+    assert tw_by_name["MM-laundry_in_basket"] == 6.0 and tw_by_name["HL-laundry_in_basket"] == 3.0
+    assert tw_by_name["HL-dishes_in_sink"] == 1.0 and tw_by_name["WD-laundry_in_basket"] == 0.5  # WD unscaled
     # only frames whose whole chunk was recorded: 3 per opening
     assert len(by_name["ME-dishes_in_sink-open"].dataset.inner) == 2 * 3
     assert set(res["results"]) == {"pi05", "random", "implicit-HL"}
@@ -241,6 +253,10 @@ def test_bad_names_and_presets_raise():
         dataclasses.replace(experiment.preset("tiny"), image_size=18)
     with pytest.raises(ValueError, match=r"Preset\.openings"):
         dataclasses.replace(experiment.preset("tiny"), openings={"laundry": 3})
+    with pytest.raises(ValueError, match=r"Preset\.task_weights"):
+        dataclasses.replace(experiment.preset("tiny"), task_weights={"laundry": 2.0})
+    with pytest.raises(ValueError, match=r"Preset\.task_weights"):
+        dataclasses.replace(experiment.preset("tiny"), task_weights={"laundry_in_basket": 0.0})
     with pytest.raises(ValueError, match="no data left"):
         experiment._stage_for(experiment.Variant(name="x", drop=("MM", "ME", "CE", "HL", "WD")), "pretrain")
 
