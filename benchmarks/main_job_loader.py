@@ -1,6 +1,7 @@
-"""The main job's training loader: ms per batch of a finished run's data, with and without the FAST memo.
+"""The main job's training loader: ms per batch of a finished run's data, with and without its caches.
 
     python benchmarks/main_job_loader.py RUN_DIR [--preset small] [--stage posttrain] [--batches 80]
+        [--modes plain,memo,memo+cache]
 
 RUN_DIR is a `pi05 run` directory with ``data/`` and ``tokenizers/`` (any preset's; the loader is built
 with ``--preset``'s batch size and layout, as `recipes.experiment_train.train_stage` builds it). Each mode
@@ -9,7 +10,9 @@ on one thread, first and last quarter of the batches separately: the first quart
 the last a warm one. Modes:
 
 - ``plain``: the FAST tokenizer as loaded (one ~1.5 ms `encode` call per robot example);
-- ``memo``: `pi05.fast_memo.MemoFast`, what the main job uses (one memo for all stages).
+- ``memo``: `pi05.fast_memo.MemoFast` (one memo for all stages);
+- ``memo+cache``: the memo and one `pi05.data.episodes.EpisodeCache` for all sources, what `pi05 run`
+  does (each source otherwise keeps its last 64 episodes and re-reads the rest).
 
 A small run directory (e.g. one made with ``--data-scale 0.01``) has few distinct chunks, so its memo
 warms fast: the warm figure is what a long run reaches once every frame has been drawn once. Writes
@@ -20,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import sys
 import time
 from pathlib import Path
@@ -38,17 +43,24 @@ def time_batches(mixture, n: int) -> list[float]:
     return out
 
 
+MODES = ("plain", "memo", "memo+cache")
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path)
     ap.add_argument("--preset", default="small")
     ap.add_argument("--stage", default="posttrain", choices=["pretrain", "posttrain"])
     ap.add_argument("--batches", type=int, default=80)
-    ap.add_argument("--modes", default="plain,memo")
+    ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--tag", default="")
     args = ap.parse_args(argv)
     if args.batches < 4:
         raise SystemExit(f"--batches: expected >= 4, got {args.batches}")
+    modes = args.modes.split(",")
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise SystemExit(f"--modes: expected some of {list(MODES)}, got {bad}")
     from pi05 import fast as fast_mod
     from recipes import experiment, experiment_data, experiment_train
 
@@ -59,41 +71,44 @@ def main(argv: list[str] | None = None) -> dict:
     st = experiment._stage_for(experiment.variant("pi05"), args.stage, p)
     cfg = experiment_train.model_config(p)
     layout = experiment_train.prompt_layout(p)
-    srcs = experiment_data.sources(
-        args.run / "data",
-        meta,
-        horizon=cfg.action_horizon,
-        kinds=st.kinds,
-        weights=dict(st.weights),
-        opening_share=p.opening_share,
-        **({"task_weights": p.task_weights} if hasattr(p, "task_weights") else {}),
-    )
     results = {}
     q = args.batches // 4
-    for mode in args.modes.split(","):
-        if mode not in ("plain", "memo"):
-            raise SystemExit(f"--modes: expected plain and / or memo, got {mode!r}")
-        if mode == "memo":
+    for mode in modes:
+        extra = {"task_weights": p.task_weights} if hasattr(p, "task_weights") else {}
+        tok, cache = fast, None
+        if mode != "plain":
             from pi05.fast_memo import MemoFast
 
             tok = MemoFast(fast)
-        else:
-            tok = fast
+        if mode == "memo+cache":
+            from pi05.data.episodes import EpisodeCache
+
+            cache = extra["episode_cache"] = EpisodeCache()
+        # fresh sources per mode: no episode cache carries over from the mode before
+        srcs = experiment_data.sources(
+            args.run / "data",
+            meta,
+            horizon=cfg.action_horizon,
+            kinds=st.kinds,
+            weights=dict(st.weights),
+            opening_share=p.opening_share,
+            **extra,
+        )
         mix = experiment_train.make_loader(p, srcs, cfg, layout, stats, tok, st, seed=0).mixture
         ts = time_batches(mix, args.batches)
-        results[mode] = {
+        r = results[mode] = {
             "ms_per_batch_first_quarter": 1e3 * sum(ts[:q]) / q,
             "ms_per_batch_last_quarter": 1e3 * sum(ts[-q:]) / q,
-            **({"memo": tok.stats()} if mode == "memo" else {}),
         }
-        r = results[mode]
+        if tok is not fast:
+            r["fast_memo"] = tok.stats()
+        if cache is not None:
+            r["episode_cache"] = cache.stats()
         print(
-            f"{mode:>5}: first {q} batches {r['ms_per_batch_first_quarter']:.1f} ms/batch, "
-            f"last {q} {r['ms_per_batch_last_quarter']:.1f} ms/batch {r.get('memo', '')}"
+            f"{mode:>10}: first {q} batches {r['ms_per_batch_first_quarter']:.1f} ms/batch, "
+            f"last {q} {r['ms_per_batch_last_quarter']:.1f} ms/batch "
+            f"{r.get('fast_memo', '')} {r.get('episode_cache', '')}"
         )
-    import os
-    import platform
-
     command = " ".join(["python benchmarks/main_job_loader.py", *(sys.argv[1:] if argv is None else argv)])
     out = {
         "benchmark": "main_job_loader",
