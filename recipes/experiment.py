@@ -256,7 +256,7 @@ PRESETS = {
         posttrain_steps=6000,
         lr=3e-4,
         augment=True,
-        save_every=1000,
+        save_every=500,  # a device call resumes from the last checkpoint: ~70 s of steps at most are lost
     ),
     "base": Preset(
         name="base",
