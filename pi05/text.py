@@ -32,10 +32,9 @@ class TextTokenizer:
     memo_size = 100_000
 
     def __init__(self, processor: sentencepiece.SentencePieceProcessor):
-        self.sp = processor
+        self.sp = p = processor
         # fixed for a processor; read once (each SentencePiece call costs ~50 µs from Python)
-        sp = processor
-        self._special = (max(sp.pad_id(), 0), sp.bos_id(), sp.eos_id(), sp.unk_id())
+        self._special = (max(p.pad_id(), 0), p.bos_id(), p.eos_id(), p.unk_id())
         self._memo: dict[str, tuple[int, ...]] = {}
 
     @classmethod
