@@ -375,7 +375,7 @@ def sources(
                 )
             # Loaded episodes stay in the run's shared cache (within its byte budget): the source's own
             # cache of 64 episodes alone re-read an episode file (~3 ms) for most examples of the
-            # small preset's 2 500 episodes.
+            # small preset's 3 072 robot episodes.
             d = CachedEpisodes(d, episode_cache)
             ds = RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths)
             return ChunkRelative(ds, rel)

@@ -202,8 +202,8 @@ class EpisodeCache:
 
     Reading an episode file costs ~3 ms (`EpisodeDir`: open, read, validate). A training mixture draws
     each example from a random episode, so with more episodes than a per-source cache holds nearly every
-    example paid that (the `small` main job: 2 500 episode files, a 64-episode cache per source). Robot
-    data at 32 px is small (the whole `small` dataset is ~0.7 GB), so one cache for all the sources of a
+    example paid that (the `small` main job: 3 072 robot episode files, a 64-episode cache per source). Robot
+    data at 32 px is small (the whole `small` dataset is about 1 GB), so one cache for all the sources of a
     run keeps all of it; past ``max_bytes`` new episodes are read, not kept. Thread-safe.
     """
 
