@@ -49,11 +49,17 @@ class MemoFast:
         return f"MemoFast({self.fast!r}, entries={len(self._ids)})"
 
     @staticmethod
-    def _key(row: np.ndarray) -> bytes:
-        h = hashlib.blake2b(digest_size=16)
-        h.update(f"{row.dtype.str}{row.shape}".encode())
-        h.update(np.ascontiguousarray(row).tobytes())
-        return h.digest()
+    def _keys(x: np.ndarray, mode: str) -> list[bytes]:
+        """One key per row of x: the digest of the rows' dtype and shape (hashed once), the row's
+        bytes, then the mode's initial ("clip" may give ids where "raise" raises)."""
+        head = hashlib.blake2b(f"{x.dtype.str}{x.shape[1:]}".encode(), digest_size=16)
+        tag = mode[:1].encode()
+        keys = []
+        for row in np.ascontiguousarray(x):
+            h = head.copy()
+            h.update(row.tobytes())
+            keys.append(h.digest() + tag)
+        return keys
 
     def encode(
         self,
@@ -66,8 +72,7 @@ class MemoFast:
         if x.ndim != 3:
             # let the tokenizer raise its own error for the wrong rank
             return self.fast.encode(x, on_unrepresentable=on_unrepresentable)
-        # the mode is part of the key: "clip" may give ids where "raise" raises
-        keys = [self._key(r) + on_unrepresentable[:1].encode() for r in x]
+        keys = self._keys(x, on_unrepresentable)
         out: list[list[int] | None] = []
         todo: list[int] = []
         for i, k in enumerate(keys):

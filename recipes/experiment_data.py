@@ -369,14 +369,11 @@ def sources(
         tw = (task_weights or {}).get(task_name, 1.0)
 
         def robot(d, target=None, name="", lengths=None, rel=rel):
-            if episode_cache is None:
-                return ChunkRelative(
-                    RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths), rel
-                )
-            # Loaded episodes stay in the run's shared cache (within its byte budget): the source's own
-            # cache of 64 episodes alone re-read an episode file (~3 ms) for most examples of the
-            # small preset's 3 072 robot episodes.
-            d = CachedEpisodes(d, episode_cache)
+            if episode_cache is not None:
+                # Loaded episodes stay in the run's shared cache (within its byte budget): the source's
+                # own cache of 64 episodes alone re-read an episode file (~3 ms) for most examples of
+                # the small preset's 3 072 robot episodes.
+                d = CachedEpisodes(d, episode_cache)
             ds = RobotDataset(d, horizon=horizon, name=name, target=target, lengths=lengths)
             return ChunkRelative(ds, rel)
 
