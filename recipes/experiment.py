@@ -84,6 +84,9 @@ class Preset:
     opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
     model: ModelSize = dataclasses.field(default_factory=ModelSize)
+    # Layers and flow steps as straight-line code instead of `lax.scan` (`VLAConfig.unroll`): the tiny
+    # preset's CPU train step is ~10 % faster unrolled; weights and results are the same either way.
+    unroll: bool = False
     max_token_len: int = 96
     state_bins: int = 32
     action_horizon: int = 10

@@ -59,6 +59,7 @@ def model_config(preset, *, head: str = "pi05"):
         vocab_size=1024,
         cameras=CAMERAS,
         max_token_len=preset.max_token_len,
+        unroll=preset.unroll,
         action_horizon=preset.action_horizon,
         action_dim=a,
         state_dim=a,
