@@ -81,6 +81,9 @@ class Preset:
     # as text, trained by cross-entropy on HL and WD, and the low level goes to a named place.
     subtask_where: tuple[str, ...] = ()
     opening_steps: int = 30
+    # Per-task override of `opening_steps` (the TIAGo's laundry pick ends ~60-100 steps in: its drive
+    # to the item alone takes 24-44).
+    task_opening_steps: dict[str, int] = dataclasses.field(default_factory=dict)
     opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
     model: ModelSize = dataclasses.field(default_factory=ModelSize)
@@ -130,12 +133,15 @@ class Preset:
         bad_tw = {t: w for t, w in self.task_weights.items() if not w > 0}
         if bad_tw:
             raise ValueError(f"Preset.task_weights: expected factors > 0, got {bad_tw}")
-        for field in ("openings", "wd_scenes", "task_weights"):
+        for field in ("openings", "wd_scenes", "task_weights", "task_opening_steps"):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
                 raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
         if self.openings and self.opening_steps < 1:
             raise ValueError(f"Preset.opening_steps: expected >= 1, got {self.opening_steps}")
+        bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
+        if bad_os:
+            raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
         if self.control not in ("ee", "joint"):
             raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
         if not 1 <= self.execute <= self.action_horizon:
@@ -158,6 +164,9 @@ class Preset:
 
     def demos_for(self, task: str) -> int:
         return self.task_demos.get(task, self.demos)
+
+    def opening_steps_for(self, task: str) -> int:
+        return self.task_opening_steps.get(task, self.opening_steps)
 
     def control_for(self, kind: str) -> str:
         return "joint" if kind == "MM" else self.control
@@ -219,10 +228,19 @@ PRESETS = {
         opening_share=2.0,
         model=ModelSize(vision_width=64, vision_depth=2),
         weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
+        # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
+        # weight: 3 % -> ~11 % of post-training, where it first beats random (README "main job").
+        task_weights={"items_in_drawer": 4.0},
         eval_episodes=32,
         execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
+        # Unrolled layers and 72 tokens: the CPU step is 1.6x faster than scanned at 96, and the time
+        # goes to 50 % more post-training steps. Every Panda and HL example fits (at most 70 tokens); the
+        # TIAGo's prompt and 12-dim state take ~63, so ~75 % of its MM and ~50 % of its VI chunks
+        # (~30 % and ~8 % at 96) train the flow loss only (counted: `fast_dropped_for_length`).
+        unroll=True,
+        max_token_len=72,
         pretrain_steps=150,
-        posttrain_steps=2200,
+        posttrain_steps=3300,
         lr=1.5e-3,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -77,11 +78,31 @@ def prompt_layout(preset):
     )
 
 
+class FlowOnlyCounter:
+    """Thread-safe counts per source name (`SceneTokenize.flow_only`)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+
+    def add(self, name: str) -> None:
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + 1
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(sorted(self._counts.items()))
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneTokenize(Tokenize):
     """`Tokenize` plus detection items (boxes -> location tokens) and expert-visible subtasks (HL)."""
 
     hl_flow: bool = False
+    # Examples per source whose FAST targets did not fit `max_token_len` (they train the flow loss only):
+    # counted, so the run's summary shows what was dropped (the TIAGo's 12-dim chunks need up to ~100
+    # FAST tokens). Shared by the loader's worker threads, hence the lock.
+    flow_only: FlowOnlyCounter = dataclasses.field(default_factory=lambda: FlowOnlyCounter(), compare=False)
 
     def __call__(self, ex, rng):
         kind = Kind(ex.get("kind", "ME"))
@@ -94,8 +115,9 @@ class SceneTokenize(Tokenize):
         except DataError:
             if self.fast is None or kind == Kind.HL:
                 raise
-            # A rare chunk whose FAST tokens do not fit max_token_len trains the flow loss only.
+            # A chunk whose FAST tokens do not fit max_token_len trains the flow loss only.
             out = dataclasses.replace(self, fast=None)(ex, rng)
+            self.flow_only.add(str(ex.get("source", kind.value)))
         if kind == Kind.HL and self.hl_flow:
             out["token_expert_mask"] = out["token_mask"].copy()
         return out
@@ -111,7 +133,9 @@ class HLFlow:
         return ex
 
 
-def make_loader(preset, sources, cfg, layout, stats, fast, stage, *, seed: int):
+def make_loader(preset, sources, cfg, layout, stats, fast, stage, *, seed: int, flow_only=None):
+    """The stage's loader; ``flow_only`` (a `FlowOnlyCounter`) counts examples whose FAST targets were
+    dropped for length."""
     from pi05.data.augment import ImagePipeline
     from pi05.data.mixture import Loader, Mixture
     from pi05.data.transforms import Cameras, Compose, Normalize, PadTo, ToModel
@@ -127,6 +151,7 @@ def make_loader(preset, sources, cfg, layout, stats, fast, stage, *, seed: int):
             state_in_prompt=stage.state_in_prompt,
             control_in_prompt=False,
             hl_flow=hl_flow,
+            flow_only=flow_only if flow_only is not None else FlowOnlyCounter(),
         ),
         ToModel(),
     ]
@@ -177,7 +202,8 @@ def train_stage(
         task_weights=preset.task_weights,
         episode_cache=episode_cache,
     )
-    loader = make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed)
+    flow_only = FlowOnlyCounter()
+    loader = make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed, flow_only=flow_only)
     key = jr.key(preset.seed)
     model = zoo.build(cfg, key=key)
     if init_from is not None:
@@ -218,6 +244,8 @@ def train_stage(
         "drawn": loader.state()["drawn_fraction"],
         "resumed_from": result.resumed_from,
         "data_wait_frac": hist[-1].get("data_wait_frac") if hist else None,
+        # per source: examples (of this call's steps) whose FAST targets did not fit max_token_len
+        "fast_dropped_for_length": flow_only.counts(),
     }
     if isinstance(fast, MemoFast):
         summary["fast_memo"] = fast.stats()

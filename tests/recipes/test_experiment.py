@@ -24,9 +24,10 @@ def short_run(tmp_path_factory):
         model=experiment.ModelSize(patch_size=4),
         demos=2,
         task_demos={},
-        openings={"dishes_in_sink": 2},
+        openings={"dishes_in_sink": 2, "laundry_in_basket": 1},
         task_weights={"laundry_in_basket": 2.0},
         opening_steps=3,
+        task_opening_steps={"laundry_in_basket": 4},
         eval_episodes=2,
         pretrain_steps=2,
         posttrain_steps=2,
@@ -56,7 +57,8 @@ def test_main_job_writes_every_stage(short_run):
     assert all(t["vi_segments"] > 0 and t["web_items"] > 0 for t in meta["tasks"].values())
     dishes = meta["tasks"]["dishes_in_sink"]
     assert dishes["openings"] == 2 and dishes["opening_frames"] == 2 * (3 + _p.action_horizon)
-    assert meta["tasks"]["laundry_in_basket"]["openings"] == 0
+    laundry = meta["tasks"]["laundry_in_basket"]
+    assert laundry["openings"] == 1 and laundry["opening_frames"] == 4 + _p.action_horizon  # its own length
     srcs = experiment_data.sources(
         out / "data", meta, horizon=_p.action_horizon, kinds=("ME", "HL"), weights={"ME": 2.0, "HL": 1.0}
     )
@@ -251,6 +253,10 @@ def test_bad_names_and_presets_raise():
         dataclasses.replace(experiment.preset("tiny"), eval_tasks=("items_in_drawer", "nope"))
     with pytest.raises(ValueError, match="patch_size"):
         dataclasses.replace(experiment.preset("tiny"), image_size=18)
+    with pytest.raises(ValueError, match=r"Preset\.task_opening_steps"):
+        dataclasses.replace(experiment.preset("tiny"), task_opening_steps={"laundry_in_basket": 0})
+    with pytest.raises(ValueError, match=r"Preset\.task_opening_steps"):
+        dataclasses.replace(experiment.preset("tiny"), task_opening_steps={"laundry": 40})
     with pytest.raises(ValueError, match=r"Preset\.openings"):
         dataclasses.replace(experiment.preset("tiny"), openings={"laundry": 3})
     with pytest.raises(ValueError, match=r"Preset\.task_weights"):
@@ -287,3 +293,43 @@ def test_scene_web_items_render_fresh_scenes():
     assert len(dets) == 3 and all(np.isfinite(d["boxes"]).all() for d in dets)
     # Different scenes (not one scene three times).
     assert len({d["names"][0] + str(d["boxes"][0]) for d in dets}) == 3
+
+
+def test_preset_unroll_changes_speed_not_numbers():
+    """`Preset.unroll` reaches the model config; the unrolled model has the scanned one's weights and loss."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    from pi05.train.losses import vla_loss
+    from recipes import experiment_train, zoo
+
+    p = dataclasses.replace(experiment.preset("tiny"), max_token_len=24, unroll=False)
+    scanned = experiment_train.model_config(p)
+    unrolled = experiment_train.model_config(dataclasses.replace(p, unroll=True))
+    assert not scanned.unroll and unrolled.unroll and experiment.preset("tiny").unroll
+    a, b = zoo.build(scanned, key=jr.key(3)), zoo.build(unrolled, key=jr.key(3))
+    leaves = lambda m: jax.tree.leaves(eqx.filter(m, eqx.is_array))
+    assert all(jnp.array_equal(x, y) for x, y in zip(leaves(a), leaves(b), strict=True))
+    rng, n, L = np.random.default_rng(0), 4, 24
+    cams = scanned.cameras
+    batch = {
+        "images": {c: jnp.asarray(rng.uniform(-1, 1, (n, 32, 32, 3)), jnp.float32) for c in cams},
+        "image_masks": {c: jnp.ones((n,), bool) for c in cams},
+        "state": jnp.asarray(rng.normal(size=(n, 12)), jnp.float32),
+        "tokens": jnp.asarray(rng.integers(3, 500, (n, L)), jnp.int32),
+        "token_mask": jnp.asarray(np.arange(L)[None] < rng.integers(8, L, (n, 1))),
+        "token_ar_mask": jnp.asarray(np.arange(L)[None] >= 12).repeat(n, 0),
+        "token_loss_mask": jnp.asarray(np.arange(L)[None] >= 12).repeat(n, 0),
+        "token_expert_mask": jnp.asarray(np.arange(L)[None] < 12).repeat(n, 0),
+        "actions": jnp.asarray(rng.normal(size=(n, 10, 12)), jnp.float32),
+        "action_mask": jnp.ones((n, 12), bool),
+        "flow_mask": jnp.ones((n,), bool),
+    }
+    loss = vla_loss(ce_weight=1.0, flow_weight=10.0)
+    la, ma = loss(a, batch, jr.key(1))
+    lb, mb = loss(b, batch, jr.key(1))
+    assert np.isfinite(float(la)) and float(ma["ce"]) > 0 and float(ma["flow"]) > 0
+    np.testing.assert_allclose(float(la), float(lb), rtol=1e-5)
+    np.testing.assert_allclose(float(ma["flow"]), float(mb["flow"]), rtol=1e-5)

@@ -1,0 +1,77 @@
+"""`SceneTokenize`: a robot example whose FAST targets do not fit trains the flow loss only, and is counted."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from pi05.data.episodes import DataError
+from pi05.prompt import PromptConfig, PromptLayout
+from pi05.text import default
+from recipes.experiment_train import FlowOnlyCounter, SceneTokenize
+
+
+class _Fast:
+    """A stand-in FAST tokenizer: `n` ids per chunk."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def encode(self, chunks):
+        return [list(range(1, self.n + 1)) for _ in chunks]
+
+
+def _example(kind="MM", source="MM-laundry_in_basket"):
+    return {
+        "kind": kind,
+        "source": source,
+        "where": source,
+        "prompt": "put the blue towel in the laundry basket",
+        "state": np.zeros(12, np.float32),
+        "state_mask": np.ones(12, bool),
+        "embodiment": "tiago",
+        "actions": np.zeros((10, 12), np.float32),
+        "action_mask": np.ones(12, bool),
+    }
+
+
+def _tok(n_fast: int, max_len: int = 72, counter=None):
+    layout = PromptLayout(default(), PromptConfig.small(max_len=max_len, state_bins=32))
+    kw = {} if counter is None else {"flow_only": counter}
+    return SceneTokenize(layout, fast=_Fast(n_fast), control_in_prompt=False, **kw)
+
+
+def test_fast_targets_that_fit_are_kept_and_not_counted():
+    t = _tok(8, max_len=96)  # the TIAGo's prompt and 12-dim state alone take ~63 tokens
+    out = t(_example(), np.random.default_rng(0))
+    assert out["token_loss_mask"].sum() > 8  # the FAST ids and the closing tokens
+    assert t.flow_only.counts() == {}
+
+
+def test_too_long_fast_targets_fall_back_to_flow_only_and_are_counted():
+    t = _tok(200)
+    out = t(_example(), np.random.default_rng(0))
+    assert out["token_loss_mask"].sum() == 0 and out["token_mask"].sum() > 0
+    t(_example(source="VI-laundry_in_basket"), np.random.default_rng(1))
+    t(_example(), np.random.default_rng(2))
+    assert t.flow_only.counts() == {"MM-laundry_in_basket": 2, "VI-laundry_in_basket": 1}
+
+
+def test_hl_examples_that_do_not_fit_still_raise():
+    t = _tok(200, max_len=8)
+    ex = {**_example(kind="HL", source="HL-laundry_in_basket"), "target": "go to the blue towel"}
+    with pytest.raises(DataError):
+        t(ex, np.random.default_rng(0))
+    assert t.flow_only.counts() == {}
+
+
+def test_counter_is_thread_safe():
+    c = FlowOnlyCounter()
+    threads = [threading.Thread(target=lambda: [c.add("a") for _ in range(2000)]) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert c.counts() == {"a": 8000}
