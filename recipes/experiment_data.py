@@ -213,7 +213,8 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
         n_open = preset.openings.get(task_name, 0)
         if n_open:
             # Different seed, so different scenes; long enough for a full chunk at each kept frame.
-            t_open = preset.make_task(task_name, horizon=preset.opening_steps_for(task_name) + preset.action_horizon)
+            horizon = preset.opening_steps_for(task_name) + preset.action_horizon
+            t_open = preset.make_task(task_name, horizon=horizon)
             o_eps, o_init = experiment_control.generate_demos(t_open, n_open, seed=seed + 500)
             openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", full=False)
             write_episodes(data_dir / f"{kind}-{task_name}-open", openings)

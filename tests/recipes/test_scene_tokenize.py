@@ -1,4 +1,4 @@
-"""`SceneTokenize`: a robot example whose FAST targets do not fit trains the flow loss only, and is counted."""
+"""`SceneTokenize`: a robot example whose FAST targets do not fit trains the flow loss only, counted."""
 
 from __future__ import annotations
 
