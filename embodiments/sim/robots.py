@@ -261,12 +261,34 @@ def _add_tiago_gripper(spec: mujoco.MjSpec, robot: SimRobot) -> None:
     mount.add_camera(name=robot.wrist_camera, pos=[-0.02, 0, 0.08], quat=[0.5, -0.5, 0.5, -0.5], fovy=70)
 
 
+def _segment_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
+    """Distance from point `p` to the segment a-b."""
+    ab = b - a
+    t = np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t * ab - p))
+
+
 def _add_capsules(spec: mujoco.MjSpec, robot: SimRobot) -> None:
+    """One capsule per link segment (parent origin to child origin), except segments whose capsule
+    would hold the robot-mounted base camera: the TIAGo's head camera sat inside its head links'
+    capsules, and ray casting from there saw only the inside of the head (every `base_0_rgb` frame of
+    the laundry task). The wrist cameras keep their view of the hand, as before."""
     colours = ([0.9, 0.9, 0.92, 1.0], [0.25, 0.25, 0.28, 1.0])
+    m = spec.compile()  # the segments' and the camera's positions at qpos0 (before any capsule)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_camlight(m, d)  # camera poses (mj_kinematics leaves them at zero)
+    cams = []
+    if robot.base_camera_mount is not None:
+        cams.append(d.cam_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, robot.base_camera)].copy())
+    xpos = lambda b: d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b.name)]
+    clearance = robot.capsule_radius  # inside the capsule
     for i, body in enumerate(spec.bodies[1:]):
         children = [c for c in spec.bodies if c.parent is body]
         for c in children:
             p = np.asarray(c.pos, float)
+            if any(_segment_distance(xpos(body), xpos(c), q) < clearance for q in cams):
+                continue
             if np.linalg.norm(p) > 0.02:
                 body.add_geom(
                     type=mujoco.mjtGeom.mjGEOM_CAPSULE,

@@ -141,6 +141,10 @@ class Task:
             else None
         )
         self.fixed_act = [(aid(j), v) for j, v in r.fixed_joints]
+        # ... and their positions at reset: the head starts at its held tilt, not level (the first
+        # frames of the head camera then see the floor, as every later one does).
+        self.fixed_qadr = np.array([m.jnt_qposadr[jid(j)] for j, _ in r.fixed_joints], np.int32)
+        self.fixed_q = np.array([v for _, v in r.fixed_joints], np.float32)
         self.arm_range = m.jnt_range[[jid(j) for j in arm]].astype(np.float32)
         self.home = np.asarray(r.home, np.float32)
         self.item_qadr = np.array([m.jnt_qposadr[jid(f"item{i}")] for i in range(self.n_items)])
@@ -229,6 +233,8 @@ class Task:
         qpos = self.model.qpos0
         qpos = qpos.at[self.arm_qadr].set(self.home)
         qpos = qpos.at[self.finger_qadr].set(self.robot.gripper_open)
+        if len(self.fixed_qadr):
+            qpos = qpos.at[self.fixed_qadr].set(self.fixed_q)
         yaw = jax.random.uniform(jax.random.fold_in(k_place, 7), (self.n_items,), minval=-0.5, maxval=0.5)
         quat = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
         for i in range(self.n_items):

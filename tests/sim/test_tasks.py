@@ -119,3 +119,34 @@ def test_language_following_items_have_distinct_colours():
     assert any(len(set(row)) < 5 for row in np.asarray(cols2).tolist())
     with pytest.raises(ValueError, match="distinct_colours"):
         scene.sample_items(keys[0], 7, allowed, True, True)
+
+
+def test_tiago_head_camera_sees_the_floor_from_the_first_frame():
+    """The head camera sat inside the head links' capsules and saw only them; the head also started
+    level and tilted down only under its servo. At reset it now looks down at the floor."""
+    import mujoco
+
+    task = household.make("laundry_in_basket", image_size=16)
+    st = task.reset(jax.random.key(0))
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(st.data.qpos)
+    mujoco.mj_forward(m, d)
+    cid = task.cams["base_0_rgb"]
+    view = -d.cam_xmat[cid].reshape(3, 3)[:, 2]
+    assert view[2] < -0.5  # tilted down (head_2_joint held at -0.75 from the start)
+    hit = np.zeros(1, np.int32)
+    groups = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # what the ray-cast renderer sees
+    dist = mujoco.mj_ray(m, d, d.cam_xpos[cid], view, groups, 1, -1, hit)
+    assert dist > 0.5 and m.geom_bodyid[hit[0]] == 0, (dist, hit)  # the floor (a world geom), not the head
+    img = np.asarray(task.images(st)["base_0_rgb"])
+    floor = np.asarray(st.layout.geom_rgba)[hit[0], :3] * 2 - 1
+    assert np.abs(img[8, 8] - floor).max() < 0.7  # the image centre has the floor's colour (shaded)
+
+
+def test_panda_keeps_its_capsules():
+    """The camera rule drops capsules only around a robot-mounted base camera (the Panda's is fixed in
+    the world), so the Panda's geometry, and every Panda image, is unchanged."""
+    from embodiments.sim import robots
+
+    assert robots.build_robot(robots.ROBOTS["panda"]).compile().ngeom == 12
