@@ -212,10 +212,10 @@ PRESETS = {
     "tiny": Preset(
         name="tiny",
         tasks=_ALL,
-        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have few demos and low
-        # weights, and neither beats random here (README "main job": more drawer data makes the drawer
-        # beat random but costs language following). The drawer's episodes stop at 120 control steps
-        # (the expert needs at most 104), which keeps the run under 15 minutes.
+        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have 12 demos each. The
+        # drawer's weight below makes it beat random; the laundry scores 0 (README "main job"). The
+        # drawer's episodes stop at 120 control steps (the expert needs at most 104), which keeps the
+        # run under 15 minutes.
         eval_tasks=tuple(t for t, _ in _ALL),
         eval_horizon={"items_in_drawer": 120},
         demos=12,
