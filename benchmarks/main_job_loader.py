@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
     results = {}
     q = args.batches // 4
     for mode in modes:
-        extra = {"task_weights": p.task_weights} if hasattr(p, "task_weights") else {}
+        extra: dict = {"task_weights": p.task_weights}
         tok, cache = fast, None
         if mode != "plain":
             from pi05.fast_memo import MemoFast
