@@ -93,7 +93,9 @@ class Preset:
     max_token_len: int = 96
     state_bins: int = 32
     action_horizon: int = 10
-    action_dim: int = 12  # the largest robot's (TIAGo: base 3, torso 1, arm 7, gripper 1)
+    # The largest robot's: in "ee" control the TIAGo's base 3 + grasp site 3 + gripper 1; "joint"
+    # control needs 12 (base 3, torso 1, arm 7, gripper 1).
+    action_dim: int = 7
     execute: int = 5
     flow_steps: int = 5
     max_subtask_tokens: int = 12
@@ -144,6 +146,14 @@ class Preset:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
         if self.control not in ("ee", "joint"):
             raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
+        mobile = "MM" in kinds.values()
+        dims = {("ee", False): 4, ("ee", True): 7, ("joint", False): 8, ("joint", True): 12}
+        need = dims[self.control, mobile]
+        if self.action_dim < need:
+            raise ValueError(
+                f"Preset.action_dim: {self.control!r} control of these tasks needs at least {need} "
+                f"(the largest robot's action), got {self.action_dim}"
+            )
         if not 1 <= self.execute <= self.action_horizon:
             raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
 
@@ -169,7 +179,8 @@ class Preset:
         return self.task_opening_steps.get(task, self.opening_steps)
 
     def control_for(self, kind: str) -> str:
-        return "joint" if kind == "MM" else self.control
+        """The control mode of a task kind: the preset's, for every robot (the mobile TIAGo too)."""
+        return self.control
 
     def make_task(self, name: str, **overrides):
         """The preset's version of a household task: control mode, item count, image size."""

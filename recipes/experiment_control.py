@@ -13,7 +13,9 @@ Cartesian steps are not (measured: per-step steps did not help, see the README).
 
 - `make_task(name, control, ...)`: the household task, as is (``joint``) or end-effector controlled
   (``ee``: action ``[x, y, z, gripper]``, the grasp site's target; state ``[x, y, z, gripper]`` of
-  the grasp site, both in the robot base frame, which is the world frame of the static Panda);
+  the grasp site, both in the robot base frame, which is the world frame of the static Panda; the
+  mobile TIAGo's action and state put its body-frame base velocity first,
+  ``[vx, vy, yaw rate, x, y, z, gripper]``, and its targets move with the base);
 - `generate_demos`: scripted-expert episodes in the task's control mode; for `language_following`
   the training demos name a uniformly random item (the eval scenes name the farthest one: a model
   that learnt "take the farthest" from the demos would follow by a shortcut, not by the prompt);
@@ -36,10 +38,14 @@ CONTROLS = ("joint", "ee")
 # The box the Panda's grasp site visits in the demos (1 % / 99 % quantiles, rounded out): counter,
 # sink and drawer; the random policy's targets are uniform in it.
 WORKSPACE = ((0.25, -0.5, 0.4), (0.7, 0.5, 0.95))
+# The same for the TIAGo's grasp site in its base frame (floor to the home posture's height), and the
+# random policy's base velocities (m/s, m/s, rad/s), as `recipes.evaluate.random_policy`'s.
+MOBILE_WORKSPACE = ((0.15, -0.2, 0.0), (0.5, 0.2, 0.75))
+MOBILE_BASE = 0.5
 
 
 class _EndEffector:
-    """Mixin over a Panda task: grasp-site targets in, grasp-site position out."""
+    """Mixin over a static-arm task: grasp-site targets in, grasp-site position out."""
 
     control = "ee"
 
@@ -62,6 +68,37 @@ class _EndEffector:
         return jnp.concatenate([d.site_xpos[self.site], grip])  # type: ignore[attr-defined]
 
 
+class _MobileEndEffector:
+    """Mixin over a mobile-manipulator task: body-frame base velocity and grasp-site targets in the
+    robot's base frame in (`[vx, vy, yaw rate, x, y, z, gripper]`); the base velocity and the grasp
+    site in the base frame out (same layout). A base-frame target moves with the robot: the hand holds
+    its place on the robot while it drives."""
+
+    control = "ee"
+
+    @property
+    def action_dim(self) -> int:
+        return 7
+
+    @lenient
+    def decide(self, state: State, action: Float[Array, " a"]):
+        if action.shape != (7,):
+            raise ValueError(
+                f"action: expected shape (7,) (vx, vy, yaw rate, x, y, z, gripper), got {action.shape}"
+            )
+        target = experts.to_world(self, state, action[3:6])  # type: ignore[arg-type]
+        joints = experts.ik(self, state, target)  # type: ignore[arg-type]
+        return self.joint_view.decide(  # type: ignore[attr-defined]
+            state, jnp.concatenate([action[:3], joints, action[6:]])
+        )
+
+    @lenient
+    def proprio(self, state: State) -> Float[Array, " s"]:
+        joint = self.joint_view.proprio(state)  # type: ignore[attr-defined]
+        site = experts.to_base(self, state, state.data.site_xpos[self.site])  # type: ignore[attr-defined]
+        return jnp.concatenate([joint[:3], site, joint[-1:]])
+
+
 def make_task(name: str, control: str = "joint", *, n_items: int | None = None, **overrides) -> Task:
     """`household.make(name, **overrides)`, end-effector controlled when `control == "ee"`;
     `n_items` replaces the scene's item count (a simpler scene)."""
@@ -73,9 +110,8 @@ def make_task(name: str, control: str = "joint", *, n_items: int | None = None, 
     task = household.make(name, **overrides)
     if control == "joint":
         return task
-    if task.robot.holonomic_base:
-        raise ValueError(f"control 'ee': task {name!r} runs the mobile {task.robot.name}; only static arms")
-    cls = type(f"EndEffector{type(task).__name__}", (_EndEffector, type(task)), {})
+    mixin = _MobileEndEffector if task.robot.holonomic_base else _EndEffector
+    cls = type(f"EndEffector{type(task).__name__}", (mixin, type(task)), {})
     ee = cls.__new__(cls)
     ee.__dict__ = task.__dict__
     # The joint-controlled task sharing the same models and fields: its `decide` (grasp assist,
@@ -117,17 +153,21 @@ def generate_demos(
 
 def random_policy(task: Task, horizon: int = 1):
     """Uniform actions in the task's control mode: joint targets in the joint range (and base
-    velocity), or grasp-site targets in `WORKSPACE`; the gripper uniform in [0, 1]."""
+    velocity), or grasp-site targets in `WORKSPACE` (the TIAGo: base velocity in +-`MOBILE_BASE` and
+    targets in `MOBILE_WORKSPACE`); the gripper uniform in [0, 1]."""
     if control_of(task) == "joint":
         from recipes import evaluate
 
         return evaluate.random_policy(task, horizon=horizon)
-    lo = np.array([*WORKSPACE[0], 0.0], np.float32)
-    hi = np.array([*WORKSPACE[1], 1.0], np.float32)
+    box = MOBILE_WORKSPACE if task.robot.holonomic_base else WORKSPACE
+    base = [MOBILE_BASE] * 3 if task.robot.holonomic_base else []
+    lo = np.array([*(-b for b in base), *box[0], 0.0], np.float32)
+    hi = np.array([*base, *box[1], 1.0], np.float32)
+    a = task.action_dim
 
     def policy(obs, key):
         b = obs["state"].shape[0]
-        return jax.random.uniform(key, (b, horizon, 4), minval=lo, maxval=hi)
+        return jax.random.uniform(key, (b, horizon, a), minval=lo, maxval=hi)
 
     return policy
 

@@ -7,10 +7,11 @@ grasp. It also returns the subtask it is doing (`kind`, `item`), turned into tex
 The IK uses the joint axes and anchors of the kinematic chain (`xaxis`, `xanchor`), so the same
 code runs on MJX data and on host copies of C MuJoCo data.
 
-The Panda experts also act in end-effector space (`expert(task, cartesian=True)`): the action is then
-the waypoint itself, the grasp site's target position (world frame) plus the gripper, so a task that
-turns targets into joint targets through `ik` (recipes.experiment_control) replays the joint-space
-expert exactly.
+The experts also act in end-effector space (`expert(task, cartesian=True)`): the action is then
+the waypoint itself, the grasp site's target position (the base frame: the world frame of the static
+Panda; the mobile TIAGo's own, its base velocity before it) plus the gripper, so a task that turns
+targets into joint targets through `ik` (recipes.experiment_control) replays the joint-space
+expert's arm motions (the Panda's exactly).
 """
 
 from __future__ import annotations
@@ -213,12 +214,33 @@ def language_expert(task: household.LanguageFollowing, state: State, cartesian: 
     return action, jnp.where(done, DONE, kind), state.target
 
 
+def to_base(task: Task, state: State, p: Float[Array, "3"]) -> Float[Array, "3"]:
+    """A world-frame point in the mobile robot's base frame (x ahead, z up from the floor)."""
+    x, y, yaw = (state.data.qpos[i] for i in task.base_qadr)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    dx, dy = p[0] - x, p[1] - y
+    return jnp.stack([c * dx + s * dy, -s * dx + c * dy, p[2]])
+
+
+def to_world(task: Task, state: State, p: Float[Array, "3"]) -> Float[Array, "3"]:
+    """The inverse of `to_base`."""
+    x, y, yaw = (state.data.qpos[i] for i in task.base_qadr)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([x + c * p[0] - s * p[1], y + s * p[0] + c * p[1], p[2]])
+
+
 REACH = 0.45  # base-to-item distance at which TIAGo reaches the floor (found by trying)
+# Where the TIAGo's end-effector expert holds the hand while it drives (base frame, m): in front of
+# the torso, above the basket's rim (0.25 m), and reachable with the grasp axis down (the home
+# posture's site is not, nor 0.4 m up: the IK stalls at ~0.36 m, found by trying).
+STOW = (0.4, 0.0, 0.35)
+CARRY_Z = {False: 0.55, True: 0.35}  # the height the item is carried over the basket at, by `cartesian`
 
 
 def laundry_expert(task: household.LaundryInBasket, state: State, cartesian: bool = False):
-    if cartesian:
-        raise ValueError("laundry_expert: cartesian=True is not supported (the TIAGo drives its base)")
+    """Drive to where the floor item is in reach, pick it, drive to the basket, drop it. With
+    `cartesian` the arm part of the action is the grasp site's target in the base frame (`STOW` while
+    driving) instead of joint targets: `[vx, vy, yaw rate, x, y, z, gripper]`."""
     d = state.data
     holding = state.held >= 0
     done = jnp.all(task.in_goal(state))
@@ -235,11 +257,16 @@ def laundry_expert(task: household.LaundryInBasket, state: State, cartesian: boo
     arrived = (jnp.linalg.norm(err_w) < 0.05) & (jnp.abs(dyaw) < 0.08)
     v = jnp.where(arrived, 0.0, v)
     w = jnp.where(arrived, 0.0, 2.5 * dyaw)
-    target, grip, kind = _pick_place(task, state, jnp.asarray(0), work, 0.55)
-    q_arm = jnp.where(arrived, ik(task, state, target), jnp.asarray(task.home))
+    target, grip, kind = _pick_place(task, state, jnp.asarray(0), work, CARRY_Z[cartesian])
     grip = jnp.where(arrived, grip, holding.astype(jnp.float32))
-    action = jnp.concatenate([v, w[None], q_arm, grip[None]])
-    hold = jnp.concatenate([jnp.zeros(3), jnp.asarray(task.home), jnp.zeros(1)])
+    if cartesian:
+        home = jnp.asarray(STOW)
+        arm = jnp.where(arrived, to_base(task, state, target), home)
+    else:
+        home = jnp.asarray(task.home)
+        arm = jnp.where(arrived, ik(task, state, target), home)
+    action = jnp.concatenate([v, w[None], arm, grip[None]])
+    hold = jnp.concatenate([jnp.zeros(3), home, jnp.zeros(1)])
     kind = jnp.where(done, DONE, jnp.where(arrived | holding, kind, DRIVE))
     return jnp.where(done, hold, action), kind, jnp.asarray(0, jnp.int32)
 
@@ -253,7 +280,7 @@ EXPERTS = {
 
 
 def expert(task: Task, cartesian: bool = False):
-    """The scripted expert of a task: `state -> (action, subtask kind, subtask item)`; `cartesian`
-    (Panda tasks): the action is `[grasp-site target xyz (m, world frame), gripper]` instead of
-    joint targets."""
+    """The scripted expert of a task: `state -> (action, subtask kind, subtask item)`; `cartesian`:
+    the arm acts in the grasp site's target xyz (m, base frame) instead of joint targets (Panda
+    `[x, y, z, gripper]`; TIAGo `[vx, vy, yaw rate, x, y, z, gripper]`)."""
     return lenient(lambda state: EXPERTS[task.config.name](task, state, cartesian))

@@ -3,8 +3,9 @@
 - `dishes_in_sink` (Panda): +1 per item picked, +1 per item in the sink; success: all in the sink.
 - `items_in_drawer` (Panda): +1 drawer opened, +1 item picked, +1 item in the drawer, +1 drawer
   closed with the item inside; success: all four.
-- `laundry_in_basket` (TIAGo, holonomic base): the item lies on the floor ~1 m away, the basket
-  elsewhere; +1 picked, +1 in the basket; success: in the basket.
+- `laundry_in_basket` (TIAGo, holonomic base): the item lies on the floor ~1 m ahead, the basket
+  ~1.7 m ahead beyond it, both in the head camera's view; +1 picked, +1 in the basket; success: in
+  the basket.
 - `language_following` (Panda): five distinct items, the named one placed farthest from the robot
   (so ignoring the prompt and taking the nearest fails; a random pick follows 20 % of the time);
   +1 named item picked, +1 named item in the sink; follow: the first item picked is the named one;
@@ -75,18 +76,23 @@ class LaundryInBasket(Task):
     max_points = 2
 
     def _fixtures(self, key, body_pos):
+        # The basket ahead, 1.5-1.9 m out and within 0.3 rad of the robot's heading.
         k_r, k_a = jax.random.split(key)
-        r = jax.random.uniform(k_r, (), minval=1.3, maxval=1.7)
-        a = jax.random.uniform(k_a, (), minval=-2.4, maxval=2.4)
+        r = jax.random.uniform(k_r, (), minval=1.5, maxval=1.9)
+        a = jax.random.uniform(k_a, (), minval=-0.3, maxval=0.3)
         return body_pos.at[self.fixture_body["basket"], :2].set(jnp.stack([r * jnp.cos(a), r * jnp.sin(a)]))
 
     def _place(self, key, layout):
+        # The item on the floor 0.8-1.05 m out, on the basket's side (within 0.3 rad of its bearing,
+        # 0.35 rad of the heading): in the head camera's view at the start (60 degrees), and the basket
+        # in view again once the robot stands at the item. The robot drives to the item, then on to the
+        # basket; nothing needs searching for, so a policy without memory can do the task.
         k_r, k_a = jax.random.split(key)
         basket = layout.body_pos[self.fixture_body["basket"], :2]
         a_basket = jnp.arctan2(basket[1], basket[0])
-        # The item lies at least 90 degrees around from the basket, so the robot must drive.
-        a = a_basket + jnp.pi + jax.random.uniform(k_a, (self.n_items,), minval=-1.5, maxval=1.5)
-        r = jax.random.uniform(k_r, (self.n_items,), minval=0.9, maxval=1.3)
+        a = a_basket + jax.random.uniform(k_a, (self.n_items,), minval=-0.3, maxval=0.3)
+        a = jnp.clip(a, -0.35, 0.35)
+        r = jax.random.uniform(k_r, (self.n_items,), minval=0.8, maxval=1.05)
         z = layout.geom_size[self.item_geom, 2] + 0.002
         return jnp.stack([r * jnp.cos(a), r * jnp.sin(a), z], -1), 0
 
@@ -147,7 +153,7 @@ _CONFIGS = {
             scene=dict(n_items=1, counter=False, sink=False, basket=True),
             categories=CLOTH,
             ood_categories=CLOTH_OOD,
-            horizon=260,
+            horizon=150,  # the expert needs at most 88 (32 eval scenes)
         ),
     ),
     "language_following": (

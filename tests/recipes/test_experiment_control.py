@@ -24,10 +24,37 @@ def test_ee_task_shapes_state_and_masks():
         task.decide(jax.tree.map(lambda x: x[0], state), np.zeros(8, np.float32))
     one = experiment_control.make_task("dishes_in_sink", "ee", n_items=1, image_size=8)
     assert one.n_items == 1 and one.max_points == 2
-    with pytest.raises(ValueError, match="only static arms"):
-        experiment_control.make_task("laundry_in_basket", "ee")
     with pytest.raises(ValueError, match="control"):
         experiment_control.make_task("dishes_in_sink", "velocity")
+
+
+def test_mobile_ee_task_targets_ride_with_the_base():
+    """The TIAGo in end-effector control: `[vx, vy, yaw rate, x, y, z, gripper]` with the grasp
+    site's target in the base frame; the state is the base velocity, the site in the base frame and
+    the gripper. Driving with a fixed base-frame target keeps the hand in place on the robot."""
+    task = experiment_control.make_task("laundry_in_basket", "ee", image_size=8)
+    assert task.action_dim == 7 and experiment_control.control_of(task) == "ee"
+    sim = host.HostSim(task)
+    state = sim.reset(jax.random.split(jax.random.key(0), 2))
+    s = np.asarray(jax.vmap(task.proprio)(state))
+    assert s.shape == (2, 7)
+    np.testing.assert_allclose(s[:, 3:6], np.asarray(state.data.site_xpos)[:, task.site], atol=1e-5)
+    with pytest.raises(ValueError, match=r"shape \(7,\)"):
+        task.decide(jax.tree.map(lambda x: x[0], state), np.zeros(12, np.float32))
+    target = np.array([*experts.STOW], np.float32)
+    act = np.tile(np.array([0.0, 0.0, 0.0, *target, 0.0], np.float32), (2, 1))
+    for _ in range(25):  # the hand reaches the stow point, standing
+        state = sim.step(state, act)
+    act[:, 0], act[:, 2] = 0.4, 0.5  # then drives forward while turning left
+    for _ in range(10):
+        state = sim.step(state, act)
+    base = np.asarray(state.data.qpos)[:, task.base_qadr]
+    assert np.all(base[:, 0] > 0.1) and np.all(base[:, 2] > 0.2)  # it moved and turned
+    s = np.asarray(jax.vmap(task.proprio)(state))
+    np.testing.assert_allclose(s[:, 3:6], np.tile(target, (2, 1)), atol=0.03)  # the hand rode along
+    pol = experiment_control.random_policy(task, horizon=3)
+    a = np.asarray(pol({"state": s}, jax.random.key(1)))
+    assert a.shape == (2, 3, 7) and np.all(np.abs(a[..., :3]) <= experiment_control.MOBILE_BASE)
 
 
 def test_cartesian_steps_move_the_hand_and_replay_the_joint_expert():

@@ -150,3 +150,23 @@ def test_panda_keeps_its_capsules():
     from embodiments.sim import robots
 
     assert robots.build_robot(robots.ROBOTS["panda"]).compile().ngeom == 12
+
+
+def test_laundry_item_and_basket_start_in_the_head_cameras_view():
+    """The item and the basket are in the head camera's picture at the start (before, the item lay
+    anywhere around the robot: 8 % of eval scenes had it within the camera's view), so a policy that
+    sees only the current frame can find both."""
+    task = household.make("laundry_in_basket", split="eval", image_size=16)
+    cid = task.cams["base_0_rgb"]
+    half = np.tan(np.deg2rad(task.mj_model.cam_fovy[cid]) / 2)
+    st = jax.vmap(task.reset)(jax.random.split(jax.random.key(3), 32))
+    d = jax.tree.map(np.asarray, st.data)  # the fixtures' per-scene positions are in the data, not mj_model
+    for i in range(32):
+        rot = d.cam_xmat[i, cid].reshape(3, 3)  # camera axes in the world: x right, y up, -z forward
+        for body in (task.item_body[0], task.fixture_body["basket"]):
+            p = rot.T @ (d.xpos[i, body] - d.cam_xpos[i, cid])
+            assert p[2] < 0, "behind the camera"
+            u, v = p[0] / -p[2], p[1] / -p[2]
+            assert abs(u) < 0.8 * half and abs(v) < 0.8 * half, (i, body, u, v, half)
+        item, basket = d.xpos[i, task.item_body[0], :2], d.xpos[i, task.fixture_body["basket"], :2]
+        assert 0.8 <= np.linalg.norm(item) <= 1.05 and np.linalg.norm(basket - item) >= 0.45
