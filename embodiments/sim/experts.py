@@ -230,6 +230,12 @@ def to_world(task: Task, state: State, p: Float[Array, "3"]) -> Float[Array, "3"
 
 
 REACH = 0.45  # base-to-item distance at which TIAGo reaches the floor (found by trying)
+# When the base counts as arrived (m from its goal, rad from facing the work): loose enough that the
+# arm picks from a spread of base poses, so the demos show the hand following the item's place in the
+# base frame rather than one memorisable spot (with 5 cm / 0.08 rad a policy that stopped 5 cm off
+# reached for the usual spot and missed).
+ARRIVE = (0.12, 0.25)
+ARRIVE_BASKET = (0.05, 0.08)  # at the basket: the joint-space arm misses its centre from 12 cm off
 # Where the TIAGo's end-effector expert holds the hand while it drives (base frame, m): in front of
 # the torso, above the basket's rim (0.25 m), and reachable with the grasp axis down (the home
 # posture's site is not, nor 0.4 m up: the IK stalls at ~0.36 m, found by trying).
@@ -254,9 +260,14 @@ def laundry_expert(task: household.LaundryInBasket, state: State, cartesian: boo
     c, s = jnp.cos(base[2]), jnp.sin(base[2])
     v = 2.0 * jnp.stack([c * err_w[0] + s * err_w[1], -s * err_w[0] + c * err_w[1]])
     dyaw = jnp.arctan2(jnp.sin(yaw_goal - base[2]), jnp.cos(yaw_goal - base[2]))
-    arrived = (jnp.linalg.norm(err_w) < 0.05) & (jnp.abs(dyaw) < 0.08)
-    v = jnp.where(arrived, 0.0, v)
-    w = jnp.where(arrived, 0.0, 2.5 * dyaw)
+    tol_xy = jnp.where(holding, ARRIVE_BASKET[0], ARRIVE[0])
+    tol_yaw = jnp.where(holding, ARRIVE_BASKET[1], ARRIVE[1])
+    arrived = (jnp.linalg.norm(err_w) < tol_xy) & (jnp.abs(dyaw) < tol_yaw)
+    # Commands as the sim runs them (it clips to the robot's limits): recorded unclipped, the demos'
+    # 1 % / 99 % action range spent most of itself on speeds that never run.
+    lim = task.robot.max_linear
+    v = jnp.where(arrived, 0.0, jnp.clip(v, -lim, lim))
+    w = jnp.where(arrived, 0.0, jnp.clip(2.5 * dyaw, -task.robot.max_angular, task.robot.max_angular))
     target, grip, kind = _pick_place(task, state, jnp.asarray(0), work, CARRY_Z[cartesian])
     grip = jnp.where(arrived, grip, holding.astype(jnp.float32))
     if cartesian:

@@ -32,6 +32,7 @@ class Category:
     name: str
     half: tuple[float, float, float]  # half extents of the box, metres
     ood: bool = False
+    cloth: bool = False  # grasped anywhere over its footprint (the grasp assist); rigid items near the centre
 
 
 CATEGORIES = (
@@ -39,13 +40,14 @@ CATEGORIES = (
     Category(name="bowl", half=(0.05, 0.05, 0.025)),
     Category(name="plate", half=(0.065, 0.065, 0.01)),
     Category(name="block", half=(0.025, 0.025, 0.025)),
-    Category(name="towel", half=(0.08, 0.06, 0.012)),
-    Category(name="shirt", half=(0.1, 0.07, 0.015)),
+    Category(name="towel", cloth=True, half=(0.08, 0.06, 0.012)),
+    Category(name="shirt", cloth=True, half=(0.1, 0.07, 0.015)),
     Category(name="mug", half=(0.035, 0.035, 0.04), ood=True),
     Category(name="tray", half=(0.07, 0.045, 0.012), ood=True),
     Category(name="carton", half=(0.03, 0.02, 0.05), ood=True),
-    Category(name="sock", half=(0.06, 0.03, 0.01), ood=True),
+    Category(name="sock", cloth=True, half=(0.06, 0.03, 0.01), ood=True),
 )
+CLOTH = np.array([c.cloth for c in CATEGORIES])  # by category index
 COLOURS = (
     ("red", (0.85, 0.1, 0.1)),
     ("green", (0.1, 0.7, 0.2)),

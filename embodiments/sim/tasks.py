@@ -2,7 +2,8 @@
 
 Notable features / deviations:
 - Grasping is a kinematic attach: when the gripper is commanded closed while its fingers are still
-  open enough to hold something and the `grasp` site is within reach of an item, the item follows
+  open enough to hold something and the `grasp` site is within reach of an item (4 cm of a rigid
+  item's centre in xy; anywhere over a cloth item's footprint), the item follows
   the site (its free-joint pose is overwritten after every physics step, velocity zeroed) until the
   gripper is commanded open. The drawer handle works the same way: while held, the drawer's
   position servo tracks the hand along the slide axis. No finger contact physics is involved.
@@ -322,11 +323,16 @@ class Task:
         items = d.xpos[self.item_body]
         half = state.layout.geom_size[self.item_geom]
         rel = site - items
-        near = (
-            (jnp.linalg.norm(rel[:, :2], axis=-1) < 0.04)
-            & (rel[:, 2] > -0.03)
-            & (rel[:, 2] < half[:, 2] + 0.025)
-        )
+        # Cloth is grabbed anywhere over its footprint (+1 cm, in the item's frame); a rigid item
+        # within 4 cm (xy) of its centre.
+        quat = d.qpos[self.item_qadr[:, None] + np.arange(3, 7)]  # items turn about z only
+        yaw = 2.0 * jnp.arctan2(quat[:, 3], quat[:, 0])
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        local = jnp.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
+        cloth = jnp.asarray(scene.CLOTH)[state.layout.item_category]
+        over = jnp.all(jnp.abs(local) < half[:, :2] + 0.01, axis=-1)
+        near_xy = (jnp.linalg.norm(rel[:, :2], axis=-1) < 0.04) | (cloth & over)
+        near = near_xy & (rel[:, 2] > -0.03) & (rel[:, 2] < half[:, 2] + 0.025)
         dist = jnp.where(near, jnp.linalg.norm(rel, axis=-1), jnp.inf)
         cand = jnp.argmin(dist).astype(jnp.int32)
         free_hand = (state.held < 0) & ~state.handle_held

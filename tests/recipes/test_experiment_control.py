@@ -55,6 +55,15 @@ def test_mobile_ee_task_targets_ride_with_the_base():
     pol = experiment_control.random_policy(task, horizon=3)
     a = np.asarray(pol({"state": s}, jax.random.key(1)))
     assert a.shape == (2, 3, 7) and np.all(np.abs(a[..., :3]) <= experiment_control.MOBILE_BASE)
+    # The expert records base commands as the sim runs them (clipped to the robot's limits).
+    ex = jax.jit(jax.vmap(experts.expert(task, cartesian=True)))
+    state = sim.reset(jax.random.split(jax.random.key(2), 2))
+    r = task.robot
+    for _ in range(4):
+        a = np.asarray(ex(state)[0])
+        assert np.all(np.abs(a[:, :2]) <= r.max_linear + 1e-6)
+        assert np.all(np.abs(a[:, 2]) <= r.max_angular + 1e-6)
+        state = sim.step(state, a)
 
 
 def test_cartesian_steps_move_the_hand_and_replay_the_joint_expert():

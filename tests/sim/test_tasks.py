@@ -1,9 +1,11 @@
 """Every household task: traceable / vmappable MJX reset and step, finite states, rubric range,
 scripted expert >= 95 %, random policy near zero, determinism (C MuJoCo backend for rollouts)."""
 
+import dataclasses
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -170,3 +172,21 @@ def test_laundry_item_and_basket_start_in_the_head_cameras_view():
             assert abs(u) < 0.8 * half and abs(v) < 0.8 * half, (i, body, u, v, half)
         item, basket = d.xpos[i, task.item_body[0], :2], d.xpos[i, task.fixture_body["basket"], :2]
         assert 0.8 <= np.linalg.norm(item) <= 1.05 and np.linalg.norm(basket - item) >= 0.45
+
+
+@pytest.mark.parametrize(("name", "offset", "grabbed"), [
+    ("laundry_in_basket", 0.05, True),  # cloth: anywhere over its footprint (towel / shirt half y >= 6 cm)
+    ("laundry_in_basket", 0.10, False),  # past the footprint's edge + 1 cm
+    ("dishes_in_sink", 0.05, False),  # rigid: within 4 cm of the centre only
+    ("dishes_in_sink", 0.03, True),
+])  # fmt: skip
+def test_grasp_assist_takes_cloth_anywhere_over_it(name, offset, grabbed):
+    task = household.make(name, image_size=8)
+    st = task.reset(jax.random.key(4))
+    d = st.data
+    item = task.item_body[0]
+    site = d.xpos[item] + d.xmat[item] @ jnp.array([0.0, offset, 0.0])  # sideways in the item's frame
+    st = dataclasses.replace(st, data=d.replace(site_xpos=d.site_xpos.at[task.site].set(site)))
+    action = task.hold_action(st.data).at[-1].set(1.0)  # close the gripper
+    after, _ = task.decide(st, action)
+    assert (int(after.held) == 0) == grabbed
