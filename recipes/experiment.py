@@ -223,10 +223,9 @@ PRESETS = {
     "tiny": Preset(
         name="tiny",
         tasks=_ALL,
-        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have 12 demos each. The
-        # drawer's weight below makes it beat random; the laundry scores 0 (README "main job"). The
-        # drawer's episodes stop at 120 control steps (the expert needs at most 104), which keeps the
-        # run under 15 minutes.
+        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have 12 demos each (README
+        # "main job" for what each task scores). The drawer's episodes stop at 120 control steps (the
+        # expert needs at most 104), which keeps the run under 15 minutes.
         eval_tasks=tuple(t for t, _ in _ALL),
         eval_horizon={"items_in_drawer": 120},
         demos=12,
@@ -235,23 +234,25 @@ PRESETS = {
         # 512 more scenes per Panda task recorded through the approach and grasp only, and fixture
         # colours fixed (items, layout and light still vary), see README "main job".
         palette="fixed",
-        openings={"dishes_in_sink": 512, "language_following": 512},
+        # ... and 256 laundry scenes recorded through the drive and the pick (64 control steps).
+        openings={"dishes_in_sink": 512, "language_following": 512, "laundry_in_basket": 256},
+        task_opening_steps={"laundry_in_basket": 64},
         opening_share=2.0,
         model=ModelSize(vision_width=64, vision_depth=2),
         weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
         # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
-        # weight: 3 % -> ~11 % of post-training, where it first beats random (README "main job").
-        task_weights={"items_in_drawer": 4.0},
+        # weight (3 % -> ~9 % of post-training), the laundry's at 2x (with its openings: ~19 %).
+        task_weights={"items_in_drawer": 4.0, "laundry_in_basket": 2.0},
         eval_episodes=32,
         execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
         # Unrolled layers and 72 tokens: the CPU step is 1.6x faster than scanned at 96, and the time
-        # goes to 50 % more post-training steps. Every Panda and HL example fits (at most 70 tokens); the
-        # TIAGo's prompt and 12-dim state take ~63, so ~75 % of its MM and ~50 % of its VI chunks
-        # (~30 % and ~8 % at 96) train the flow loss only (counted: `fast_dropped_for_length`).
+        # goes to more post-training steps. Every Panda and HL example fits (at most 70 tokens); the
+        # TIAGo's long prompt leaves some of its MM and VI chunks without FAST targets: they train the
+        # flow loss only (counted per source: `fast_dropped_for_length` in each stage's summary).
         unroll=True,
         max_token_len=72,
         pretrain_steps=150,
-        posttrain_steps=3300,
+        posttrain_steps=3600,
         lr=1.5e-3,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's
