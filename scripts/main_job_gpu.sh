@@ -26,7 +26,11 @@ done
 mkdir -p "$out_dir"
 status=0
 timeout "$limit" "$PY" -m recipes.experiment "$@" 2>&1 | tee -a "$out_dir/gpu_log.txt" || status=$?
-echo "== main job exit $status (124: stopped at ${limit}s; call again to resume)"
+if [ "$status" -eq 124 ]; then
+  echo "== main job stopped at ${limit}s (exit 124): call again on the warm machine to resume"
+else
+  echo "== main job exit $status"
+fi
 if [ -n "${OUT:-}" ]; then
   (cd "$out_dir" && find . -maxdepth 4 -path ./data -prune -o \( -name '*.json' -o -name '*.md' -o -name '*.png' -o -name '*.gif' \
     -o -name '*.txt' -o -name '*.csv' \) -size -4M -print0 | xargs -0 -r cp --parents -t "$OUT")
