@@ -1,4 +1,5 @@
-"""End-effector control for the main job's Panda tasks, and the demos / baselines that go with it.
+"""End-effector control for the main job's tasks (the Panda's and the mobile TIAGo's), and the demos /
+baselines that go with it.
 
 Why: with joint targets a tiny model must learn the Panda's inverse kinematics from 32 px images and
 a coarsely binned joint state, and in the measured runs it reached within 2 cm (xy) of the items
@@ -9,7 +10,9 @@ moves towards it with the scripted experts' damped least-squares step (`experts.
 grasp axis down, null space towards the home posture), so the same expert, acting in targets
 (`experts.expert(cartesian=True)`), replays its joint-space demos exactly. A target is constant
 while the hand travels to it (the item's position, the point above the sink), which per-step
-Cartesian steps are not (measured: per-step steps did not help, see the README).
+Cartesian steps are not (measured: per-step steps did not help, see the README). The TIAGo's arm
+works the same way in its base frame, with its base velocity in front (session 10: its laundry task
+first beat random with it).
 
 - `make_task(name, control, ...)`: the household task, as is (``joint``) or end-effector controlled
   (``ee``: action ``[x, y, z, gripper]``, the grasp site's target; state ``[x, y, z, gripper]`` of
