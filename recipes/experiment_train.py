@@ -100,8 +100,8 @@ class SceneTokenize(Tokenize):
 
     hl_flow: bool = False
     # Examples per source whose FAST targets did not fit `max_token_len` (they train the flow loss only):
-    # counted, so the run's summary shows what was dropped (the TIAGo's 12-dim chunks need up to ~100
-    # FAST tokens). Shared by the loader's worker threads, hence the lock.
+    # counted, so the run's summary shows what was dropped (the TIAGo's long prompt leaves its chunks
+    # the least room). Shared by the loader's worker threads, hence the lock.
     flow_only: FlowOnlyCounter = dataclasses.field(default_factory=FlowOnlyCounter, compare=False)
 
     def __call__(self, ex, rng):

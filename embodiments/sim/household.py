@@ -153,7 +153,7 @@ _CONFIGS = {
             scene=dict(n_items=1, counter=False, sink=False, basket=True),
             categories=CLOTH,
             ood_categories=CLOTH_OOD,
-            horizon=150,  # the expert needs at most 88 (32 eval scenes)
+            horizon=150,  # the expert needs at most 97 (32 eval scenes)
         ),
     ),
     "language_following": (

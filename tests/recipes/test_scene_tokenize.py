@@ -44,7 +44,7 @@ def _tok(n_fast: int, max_len: int = 72, counter=None):
 
 
 def test_fast_targets_that_fit_are_kept_and_not_counted():
-    t = _tok(8, max_len=96)  # the TIAGo's prompt and 12-dim state alone take ~63 tokens
+    t = _tok(8, max_len=96)  # the example's TIAGo prompt and 12-dim state take ~63 tokens
     out = t(_example(), np.random.default_rng(0))
     assert out["token_loss_mask"].sum() > 8  # the FAST ids and the closing tokens
     assert t.flow_only.counts() == {}
