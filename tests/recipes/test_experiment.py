@@ -313,18 +313,18 @@ def test_preset_unroll_changes_speed_not_numbers():
     leaves = lambda m: jax.tree.leaves(eqx.filter(m, eqx.is_array))
     assert all(jnp.array_equal(x, y) for x, y in zip(leaves(a), leaves(b), strict=True))
     rng, n, L = np.random.default_rng(0), 4, 24
-    cams = scanned.cameras
+    cams, a_dim = scanned.cameras, p.action_dim
     batch = {
         "images": {c: jnp.asarray(rng.uniform(-1, 1, (n, 32, 32, 3)), jnp.float32) for c in cams},
         "image_masks": {c: jnp.ones((n,), bool) for c in cams},
-        "state": jnp.asarray(rng.normal(size=(n, 12)), jnp.float32),
+        "state": jnp.asarray(rng.normal(size=(n, a_dim)), jnp.float32),
         "tokens": jnp.asarray(rng.integers(3, 500, (n, L)), jnp.int32),
         "token_mask": jnp.asarray(np.arange(L)[None] < rng.integers(8, L, (n, 1))),
         "token_ar_mask": jnp.asarray(np.arange(L)[None] >= 12).repeat(n, 0),
         "token_loss_mask": jnp.asarray(np.arange(L)[None] >= 12).repeat(n, 0),
         "token_expert_mask": jnp.asarray(np.arange(L)[None] < 12).repeat(n, 0),
-        "actions": jnp.asarray(rng.normal(size=(n, 10, 12)), jnp.float32),
-        "action_mask": jnp.ones((n, 12), bool),
+        "actions": jnp.asarray(rng.normal(size=(n, 10, a_dim)), jnp.float32),
+        "action_mask": jnp.ones((n, a_dim), bool),
         "flow_mask": jnp.ones((n,), bool),
     }
     loss = vla_loss(ce_weight=1.0, flow_weight=10.0)
