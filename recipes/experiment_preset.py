@@ -1,0 +1,307 @@
+"""The main job's presets: `ModelSize`, `Preset` (every field of a run: tasks, data, model, training,
+evaluation) and the named `PRESETS` (tiny on a CPU, small and base on a GPU). `recipes.experiment`
+re-exports them; `Preset.from_dict` reads a run directory's ``preset.json`` back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ModelSize:
+    width: int = 64
+    depth: int = 2
+    mlp_dim: int = 128
+    expert_width: int = 64
+    expert_mlp_dim: int = 128
+    heads: int = 4
+    head_dim: int = 16
+    vision_width: int = 32
+    vision_depth: int = 1
+    patch_size: int = 8
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Preset:
+    """Everything a main job run depends on. Override fields with `dataclasses.replace` or `scaled`."""
+
+    name: str
+    tasks: tuple[tuple[str, str], ...]  # (task, kind): kind in ME / CE (Panda) or MM (TIAGo)
+    eval_tasks: tuple[str, ...]
+    demos: int  # expert episodes per task
+    task_demos: dict[str, int] = dataclasses.field(default_factory=dict)  # per-task override of demos
+    eval_episodes: int
+    eval_split: str = "eval"
+    eval_horizon: dict[str, int] = dataclasses.field(default_factory=dict)  # control steps; default: task's
+    image_size: int = 32
+    # Panda (ME / CE) control: "ee" (Cartesian grasp-site steps, see recipes.experiment_control) or
+    # "joint" (absolute joint targets); the mobile TIAGo (MM) always uses joint targets.
+    control: str = "ee"
+    task_items: dict[str, int] = dataclasses.field(default_factory=dict)  # per-task item count override
+    # "random" (fixtures tinted per scene) or "fixed" (fixture colours fixed; items, layout, light vary)
+    palette: str = "random"
+    # Episode openings: per task, this many more training scenes recorded for their first
+    # `opening_steps` control steps only (the approach and grasp: where the policy must find the item in
+    # the image), a cheap way to show the model many more scenes. They join the task's robot data
+    # (and HL, WD) at `opening_share` of the full demos' mixture weight.
+    openings: dict[str, int] = dataclasses.field(default_factory=dict)
+    # Scene-only web data: per task, this many more training scenes rendered once (no rollout) and
+    # turned into WD items (caption, colour / count / left VQA, detection boxes). Rendering is ~80
+    # scenes/s on 2 CPU cores against ~1 demo opening/s, so this is the cheap way to show the
+    # backbone the thousands of scenes that grounding a named item needs (scripts/probe_vision.py).
+    wd_scenes: dict[str, int] = dataclasses.field(default_factory=dict)
+    # Tasks whose pick subtasks (and WD "where is ...?" items) name the item's counter slot ("pick up
+    # the red cup back left", `TaskConfig.subtask_where`): the high level then grounds the named item
+    # as text, trained by cross-entropy on HL and WD, and the low level goes to a named place.
+    subtask_where: tuple[str, ...] = ()
+    opening_steps: int = 30
+    # Per-task override of `opening_steps` (the TIAGo's laundry pick ends ~60-100 steps in: its drive
+    # to the item alone takes 24-44).
+    task_opening_steps: dict[str, int] = dataclasses.field(default_factory=dict)
+    opening_share: float = 0.5
+    keep_done: int = 3  # idle "done" steps kept at the end of each demo
+    model: ModelSize = dataclasses.field(default_factory=ModelSize)
+    # Layers and flow steps as straight-line code instead of `lax.scan` (`VLAConfig.unroll`): the tiny
+    # preset's CPU train step is ~10 % faster unrolled; weights and results are the same either way.
+    unroll: bool = False
+    max_token_len: int = 96
+    state_bins: int = 32
+    action_horizon: int = 10
+    # The largest robot's: in "ee" control the TIAGo's base 3 + grasp site 3 + gripper 1; "joint"
+    # control needs 12 (base 3, torso 1, arm 7, gripper 1).
+    action_dim: int = 7
+    execute: int = 5
+    flow_steps: int = 5
+    max_subtask_tokens: int = 12
+    batch_size: int = 32
+    weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight per kind, override
+    # Per-task factor on the mixture weights of that task's robot, HL and VI sources (openings too): a
+    # task with few demos (the drawer, the TIAGo) can get its share back without changing the kinds'.
+    task_weights: dict[str, float] = dataclasses.field(default_factory=dict)
+    pretrain_steps: int = 200
+    posttrain_steps: int = 700
+    lr: float = 1e-3
+    augment: bool = False
+    dtype: str = "float32"
+    save_every: int = 200
+    fast_vocab: int = 256
+    seed: int = 0
+
+    def __post_init__(self):
+        bad = [k for _, k in self.tasks if k not in ("ME", "CE", "MM")]
+        if bad:
+            raise ValueError(f"Preset.tasks: kinds must be ME, CE or MM, got {bad}")
+        missing = sorted(set(self.eval_tasks) - {t for t, _ in self.tasks})
+        if missing:
+            raise ValueError(f"Preset.eval_tasks: {missing} have no demonstrations in Preset.tasks")
+        if self.image_size % self.model.patch_size:
+            raise ValueError(
+                f"Preset.image_size: expected a multiple of model.patch_size={self.model.patch_size}, "
+                f"got {self.image_size}"
+            )
+        kinds = dict(self.tasks)
+        bad_where = sorted(t for t in self.subtask_where if kinds.get(t) not in ("ME", "CE"))
+        if bad_where:
+            raise ValueError(
+                f"Preset.subtask_where: expected static-arm (ME / CE) tasks of Preset.tasks, whose items sit "
+                f"in the counter slots, got {bad_where}"
+            )
+        bad_tw = {t: w for t, w in self.task_weights.items() if not w > 0}
+        if bad_tw:
+            raise ValueError(f"Preset.task_weights: expected factors > 0, got {bad_tw}")
+        for field in ("openings", "wd_scenes", "task_weights", "task_opening_steps"):
+            unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
+            if unknown:
+                raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
+        if self.openings and self.opening_steps < 1:
+            raise ValueError(f"Preset.opening_steps: expected >= 1, got {self.opening_steps}")
+        bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
+        if bad_os:
+            raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
+        if self.control not in ("ee", "joint"):
+            raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
+        mobile = "MM" in kinds.values()
+        dims = {("ee", False): 4, ("ee", True): 7, ("joint", False): 8, ("joint", True): 12}
+        need = dims[self.control, mobile]
+        if self.action_dim < need:
+            raise ValueError(
+                f"Preset.action_dim: {self.control!r} control of these tasks needs at least {need} "
+                f"(the largest robot's action), got {self.action_dim}"
+            )
+        if not 1 <= self.execute <= self.action_horizon:
+            raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Preset:
+        """The inverse of `dataclasses.asdict` (what `run` writes to ``preset.json``)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"Preset.from_dict: unknown fields {unknown}")
+        d = dict(d)
+        d["tasks"] = tuple(tuple(t) for t in d["tasks"])
+        d["eval_tasks"] = tuple(d["eval_tasks"])
+        d["subtask_where"] = tuple(d.get("subtask_where", ()))
+        if "model" in d:
+            d["model"] = ModelSize(**d["model"])
+        return cls(**d)
+
+    def demos_for(self, task: str) -> int:
+        return self.task_demos.get(task, self.demos)
+
+    def opening_steps_for(self, task: str) -> int:
+        return self.task_opening_steps.get(task, self.opening_steps)
+
+    def control_for(self, kind: str) -> str:
+        """The control mode of a task kind: the preset's, for every robot (the mobile TIAGo too)."""
+        return self.control
+
+    def make_task(self, name: str, **overrides):
+        """The preset's version of a household task: control mode, item count, image size."""
+        from recipes import experiment_control
+
+        kind = dict(self.tasks)[name]
+        return experiment_control.make_task(
+            name,
+            self.control_for(kind),
+            n_items=self.task_items.get(name),
+            image_size=self.image_size,
+            palette=self.palette,
+            subtask_where=name in self.subtask_where,
+            **overrides,
+        )
+
+    def scaled(self, steps: float = 1.0, data: float = 1.0) -> Preset:
+        """The same run with fewer steps / episodes (CI's shortened main job)."""
+        s = lambda x, f, lo: max(lo, round(x * f))
+        return dataclasses.replace(
+            self,
+            pretrain_steps=s(self.pretrain_steps, steps, 2),
+            posttrain_steps=s(self.posttrain_steps, steps, 2),
+            demos=s(self.demos, data, 2),
+            task_demos={t: s(n, data, 2) for t, n in self.task_demos.items()},
+            openings={t: s(n, data, 2) for t, n in self.openings.items()},
+            wd_scenes={t: s(n, data, 2) for t, n in self.wd_scenes.items()},
+            eval_episodes=s(self.eval_episodes, data, 2),
+        )
+
+
+_ALL = (
+    ("dishes_in_sink", "ME"),
+    ("language_following", "ME"),
+    ("items_in_drawer", "CE"),
+    ("laundry_in_basket", "MM"),
+)
+PRESETS = {
+    # CPU, 2 cores, < 15 minutes: 32 px images in 8 px patches, a 2-layer model, short chunks.
+    "tiny": Preset(
+        name="tiny",
+        tasks=_ALL,
+        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have 12 demos each (README
+        # "main job" for what each task scores). The drawer's episodes stop at 120 control steps (the
+        # expert needs at most 104), which keeps the run under 15 minutes.
+        eval_tasks=tuple(t for t, _ in _ALL),
+        eval_horizon={"items_in_drawer": 120},
+        demos=12,
+        task_demos={"dishes_in_sink": 64, "language_following": 64},
+        # A from-scratch ViT needs many scenes to localise items (64 demo scenes: it memorises them):
+        # 512 more scenes per Panda task recorded through the approach and grasp only, and fixture
+        # colours fixed (items, layout and light still vary), see README "main job".
+        palette="fixed",
+        # ... and 256 laundry scenes recorded through the drive and the pick (64 control steps).
+        openings={"dishes_in_sink": 512, "language_following": 512, "laundry_in_basket": 256},
+        task_opening_steps={"laundry_in_basket": 64},
+        opening_share=2.0,
+        model=ModelSize(vision_width=64, vision_depth=2),
+        weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
+        # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
+        # weight (3 % -> ~9 % of post-training), the laundry's at 2x (with its openings: ~19 %).
+        task_weights={"items_in_drawer": 4.0, "laundry_in_basket": 2.0},
+        eval_episodes=32,
+        execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
+        # Unrolled layers and 72 tokens: the CPU step is 1.6x faster than scanned at 96, and the time
+        # goes to more post-training steps. Every Panda and HL example fits (at most 70 tokens); the
+        # TIAGo's long prompt leaves some of its MM and VI chunks without FAST targets: they train the
+        # flow loss only (counted per source: `fast_dropped_for_length` in each stage's summary).
+        unroll=True,
+        max_token_len=72,
+        pretrain_steps=150,
+        posttrain_steps=3600,
+        lr=1.5e-3,
+    ),
+    # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's
+    # lessons (fixed fixture colours, many cheap opening scenes for the Panda tasks).
+    "small": Preset(
+        name="small",
+        tasks=_ALL,
+        eval_tasks=tuple(t for t, _ in _ALL),
+        demos=256,
+        palette="fixed",
+        openings={"dishes_in_sink": 1024, "language_following": 1024},
+        opening_share=1.0,
+        eval_episodes=64,
+        image_size=32,
+        model=ModelSize(
+            width=256,
+            depth=6,
+            mlp_dim=1024,
+            expert_width=128,
+            expert_mlp_dim=512,
+            heads=8,
+            head_dim=32,
+            vision_width=128,
+            vision_depth=4,
+            patch_size=4,
+        ),
+        max_token_len=96,
+        state_bins=64,
+        action_horizon=16,
+        execute=8,
+        flow_steps=10,
+        batch_size=64,
+        pretrain_steps=6000,
+        posttrain_steps=6000,
+        lr=3e-4,
+        augment=True,
+        save_every=500,  # a device call resumes from the last checkpoint: ~70 s of steps at most are lost
+    ),
+    "base": Preset(
+        name="base",
+        tasks=_ALL,
+        eval_tasks=tuple(t for t, _ in _ALL),
+        demos=1024,
+        eval_episodes=128,
+        image_size=64,
+        model=ModelSize(
+            width=512,
+            depth=12,
+            mlp_dim=2048,
+            expert_width=256,
+            expert_mlp_dim=1024,
+            heads=8,
+            head_dim=64,
+            vision_width=256,
+            vision_depth=8,
+            patch_size=8,
+        ),
+        max_token_len=128,
+        state_bins=128,
+        action_horizon=16,
+        execute=8,
+        flow_steps=10,
+        batch_size=128,
+        pretrain_steps=20000,
+        posttrain_steps=20000,
+        lr=2e-4,
+        augment=True,
+        dtype="bfloat16",
+        save_every=2000,
+    ),
+}
+
+
+def preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
+    return PRESETS[name]
