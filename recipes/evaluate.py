@@ -58,12 +58,15 @@ def expert_policy(task: Task) -> Callable:
     return lambda obs, key: fn(obs["sim"])
 
 
+RANDOM_BASE = 0.5  # the random policy's base velocity bound (m/s, m/s, rad/s) on mobile robots
+
+
 def random_policy(task: Task, horizon: int = 1) -> Callable:
     """Uniform joint targets within the joint range, random base velocity and gripper."""
-    lo = np.concatenate([[-0.5] * 3 * task.robot.holonomic_base, task.arm_range[:, 0], [0.0]]).astype(
+    lo = np.concatenate([[-RANDOM_BASE] * 3 * task.robot.holonomic_base, task.arm_range[:, 0], [0.0]]).astype(
         np.float32
     )
-    hi = np.concatenate([[0.5] * 3 * task.robot.holonomic_base, task.arm_range[:, 1], [1.0]]).astype(
+    hi = np.concatenate([[RANDOM_BASE] * 3 * task.robot.holonomic_base, task.arm_range[:, 1], [1.0]]).astype(
         np.float32
     )
 

@@ -41,10 +41,9 @@ CONTROLS = ("joint", "ee")
 # The box the Panda's grasp site visits in the demos (1 % / 99 % quantiles, rounded out): counter,
 # sink and drawer; the random policy's targets are uniform in it.
 WORKSPACE = ((0.25, -0.5, 0.4), (0.7, 0.5, 0.95))
-# The same for the TIAGo's grasp site in its base frame (floor to the home posture's height), and the
-# random policy's base velocities (m/s, m/s, rad/s), as `recipes.evaluate.random_policy`'s.
+# The same for the TIAGo's grasp site in its base frame (floor to the home posture's height); its
+# base velocities are drawn within `recipes.evaluate.RANDOM_BASE`, as in joint control.
 MOBILE_WORKSPACE = ((0.15, -0.2, 0.0), (0.5, 0.2, 0.75))
-MOBILE_BASE = 0.5
 
 
 class _EndEffector:
@@ -156,14 +155,14 @@ def generate_demos(
 
 def random_policy(task: Task, horizon: int = 1):
     """Uniform actions in the task's control mode: joint targets in the joint range (and base
-    velocity), or grasp-site targets in `WORKSPACE` (the TIAGo: base velocity in +-`MOBILE_BASE` and
+    velocity), or grasp-site targets in `WORKSPACE` (the TIAGo: base velocity in +-`evaluate.RANDOM_BASE` and
     targets in `MOBILE_WORKSPACE`); the gripper uniform in [0, 1]."""
-    if control_of(task) == "joint":
-        from recipes import evaluate
+    from recipes import evaluate
 
+    if control_of(task) == "joint":
         return evaluate.random_policy(task, horizon=horizon)
     box = MOBILE_WORKSPACE if task.robot.holonomic_base else WORKSPACE
-    base = [MOBILE_BASE] * 3 if task.robot.holonomic_base else []
+    base = [evaluate.RANDOM_BASE] * 3 if task.robot.holonomic_base else []
     lo = np.array([*(-b for b in base), *box[0], 0.0], np.float32)
     hi = np.array([*base, *box[1], 1.0], np.float32)
     a = task.action_dim

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from embodiments.sim import experts, host
-from recipes import experiment_control
+from recipes import evaluate, experiment_control
 
 
 def test_ee_task_shapes_state_and_masks():
@@ -54,7 +54,7 @@ def test_mobile_ee_task_targets_ride_with_the_base():
     np.testing.assert_allclose(s[:, 3:6], np.tile(target, (2, 1)), atol=0.03)  # the hand rode along
     pol = experiment_control.random_policy(task, horizon=3)
     a = np.asarray(pol({"state": s}, jax.random.key(1)))
-    assert a.shape == (2, 3, 7) and np.all(np.abs(a[..., :3]) <= experiment_control.MOBILE_BASE)
+    assert a.shape == (2, 3, 7) and np.all(np.abs(a[..., :3]) <= evaluate.RANDOM_BASE)
     # The expert records base commands as the sim runs them (clipped to the robot's limits).
     ex = jax.jit(jax.vmap(experts.expert(task, cartesian=True)))
     state = sim.reset(jax.random.split(jax.random.key(2), 2))
