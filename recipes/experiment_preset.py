@@ -257,13 +257,18 @@ PRESETS = {
         max_token_len=96,
         state_bins=64,
         action_horizon=16,
-        execute=8,
+        # 4 of each 16-step chunk run before the next call (session 10 ran 8: up to 32 cm open loop).
+        execute=4,
         flow_steps=10,
         batch_size=64,
         pretrain_steps=6000,
         posttrain_steps=6000,
         lr=3e-4,
-        augment=True,
+        # No image augmentation (session 11; sessions 8-10 used openpi's): the simulated cameras are
+        # fixed, items must be found to within the 4 cm grasp assist at 32 px (1 px ~ 3 cm), and the
+        # recipe's crop / rotation moves pixels by up to ~1.4 px and its colour jitter blurs the colours
+        # that the prompts name. The tiny preset never augmented.
+        augment=False,
         save_every=500,  # a device call resumes from the last checkpoint: ~70 s of steps at most are lost
     ),
     "base": Preset(
