@@ -87,7 +87,12 @@ def _stage_for(v: Variant, stage_name: str, p: Preset | None = None) -> stage_re
     if not kinds:
         raise ValueError(f"variant {v.name!r}: stage {stage_name!r} has no data left after dropping {v.drop}")
     weights = {**dict(st.weights), **(p.weights if p is not None else {})}
-    return dataclasses.replace(st, kinds=kinds, weights=tuple(weights.items()))
+    if p is not None and stage_name == "pretrain":
+        weights.update(p.pretrain_weights)
+    st = dataclasses.replace(st, kinds=kinds, weights=tuple(weights.items()))
+    if p is not None and not p.proprio:
+        st = dataclasses.replace(st, state_in_prompt=False)
+    return st
 
 
 class Timer:
@@ -164,11 +169,20 @@ def run(
     episode_cache = EpisodeCache()
     timer.record("2 stats + FAST", time.perf_counter() - t0)
 
-    # 3. training --------------------------------------------------------------------------------
+    # 3. + 4. training and evaluation, one variant after the other: a run stopped by a time limit
+    # (a GPU call) has π0.5's and the random policy's numbers before the comparisons train ----------
     trained: dict[str, Path] = {}
-    for v in variants:
+    from recipes import evaluate, experiment_control
+
+    results: dict[str, dict[str, dict]] = {}
+    subtasks: dict[str, list[str]] = {}
+    video_path = None
+    layout = experiment_train.prompt_layout(p)
+    tasks = {t: p.make_task(t, split=p.eval_split) for t in p.eval_tasks}
+
+    def train(v: Variant) -> None:
         if not v.train or v.train_id is not None:
-            continue
+            return
         prev = None
         for i, stage_name in enumerate(v.train):
             st = _stage_for(v, stage_name, p)
@@ -208,19 +222,12 @@ def run(
             prev = out_dir
         trained[v.name] = prev  # type: ignore[assignment]
 
-    # 4. evaluation ------------------------------------------------------------------------------
-    from recipes import evaluate, experiment_control
-
-    results: dict[str, dict[str, dict]] = {}
-    subtasks: dict[str, list[str]] = {}
-    video_path = None
-    layout = experiment_train.prompt_layout(p)
-    tasks = {t: p.make_task(t, split=p.eval_split) for t in p.eval_tasks}
-    for v in variants:
+    def evaluate_variant(v: Variant) -> None:
+        nonlocal video_path
         path = run_dir / "eval" / f"{v.name}.json"
         if path.exists():
             results[v.name] = json.loads(path.read_text())
-            continue
+            return
         say(f"4/4 evaluate {v.name} ({v.inference}) on {len(tasks)} tasks x {p.eval_episodes} unseen scenes")
         t0 = time.perf_counter()
         model = None
@@ -240,7 +247,7 @@ def run(
                     stats,
                     task,
                     mode=v.inference,
-                    state_in_prompt=v.train != ("pi0",),
+                    state_in_prompt=v.train != ("pi0",) and p.proprio,
                     preset=p,
                 )
             cfg_exec = 1 if v.inference == "expert" else p.execute
@@ -268,6 +275,10 @@ def run(
         path.write_text(json.dumps(res, indent=1))
         results[v.name] = res
         timer.record(f"4 eval {v.name}", time.perf_counter() - t0, f"{len(tasks)} tasks x {p.eval_episodes}")
+
+    for v in variants:
+        train(v)
+        evaluate_variant(v)
 
     experiment_eval.comparison_figure(results, run_dir / "figures" / "comparison.png")
     info = {

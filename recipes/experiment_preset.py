@@ -61,6 +61,12 @@ class Preset:
     task_opening_steps: dict[str, int] = dataclasses.field(default_factory=dict)
     opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
+    # The robot state as a model input (π0.5: discretised in the prompt; π0: its state vector). Off,
+    # the policy sees only images and text (README "main job": proprioception as a shortcut).
+    proprio: bool = True
+    # The Panda's (ME / CE tasks') start: home joints + uniform noise of this many radians per joint
+    # (`TaskConfig.start_jitter`), in training and unseen scenes alike; 0 starts every episode at home.
+    start_jitter: float = 0.0
     model: ModelSize = dataclasses.field(default_factory=ModelSize)
     # Layers and flow steps as straight-line code instead of `lax.scan` (`VLAConfig.unroll`): the tiny
     # preset's CPU train step is ~10 % faster unrolled; weights and results are the same either way.
@@ -76,6 +82,9 @@ class Preset:
     max_subtask_tokens: int = 12
     batch_size: int = 32
     weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight per kind, override
+    # Pre-training's weights per kind on top of `weights` (e.g. WD up: where the backbone learns to
+    # localise items by their boxes as location tokens, before the expert exists).
+    pretrain_weights: dict[str, float] = dataclasses.field(default_factory=dict)
     # Per-task factor on the mixture weights of that task's robot, HL and VI sources (openings too): a
     # task with few demos (the drawer, the TIAGo) can get its share back without changing the kinds'.
     task_weights: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -169,6 +178,7 @@ class Preset:
             image_size=self.image_size,
             palette=self.palette,
             subtask_where=name in self.subtask_where,
+            **({"start_jitter": self.start_jitter} if self.start_jitter and kind in ("ME", "CE") else {}),
             **overrides,
         )
 

@@ -64,6 +64,10 @@ class TaskConfig:
     # and column, `experts.where_words`), so the high level grounds the named item in text and the low
     # level goes to a named place (the subtask as a spatial step, as embodied chain-of-thought does).
     subtask_where: bool = False
+    # The arm starts at its home joints plus uniform noise of this many radians per joint (0: always
+    # home). With one start pose the hand's position alone tells a policy which way a demo is heading
+    # (a straight line from home to the item), so it can copy the state instead of looking.
+    start_jitter: float = 0.0
 
     def __post_init__(self):
         if self.palette not in ("random", "fixed"):
@@ -72,6 +76,8 @@ class TaskConfig:
             raise ValueError(f"TaskConfig.split: expected one of {sorted(scene.SPLITS)}, got {self.split!r}")
         if self.horizon < 1:
             raise ValueError(f"TaskConfig.horizon: expected >= 1, got {self.horizon}")
+        if not 0.0 <= self.start_jitter <= 0.5:
+            raise ValueError(f"TaskConfig.start_jitter: expected radians in [0, 0.5], got {self.start_jitter}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -232,7 +238,11 @@ class Task:
         layout, k_place = self._layout(key)
         item_xyz, target = self._place(k_place, layout)
         qpos = self.model.qpos0
-        qpos = qpos.at[self.arm_qadr].set(self.home)
+        home = jnp.asarray(self.home, jnp.float32)
+        if self.config.start_jitter > 0:
+            j = self.config.start_jitter
+            home = home + jax.random.uniform(jax.random.fold_in(k_place, 11), home.shape, minval=-j, maxval=j)
+        qpos = qpos.at[self.arm_qadr].set(home)
         qpos = qpos.at[self.finger_qadr].set(self.robot.gripper_open)
         if len(self.fixed_qadr):
             qpos = qpos.at[self.fixed_qadr].set(self.fixed_q)

@@ -242,6 +242,13 @@ def test_preset_overrides_demos_and_weights():
     assert p.scaled(data=0.5).demos_for("dishes_in_sink") == 4
     st = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
     assert dict(st.weights)["ME"] == 7.0 and "CE" not in st.kinds
+    assert st.state_in_prompt
+    q = dataclasses.replace(p, pretrain_weights={"WD": 3.0}, proprio=False, start_jitter=0.2)
+    pre, post = (experiment._stage_for(experiment.variant("pi05"), s, q) for s in ("pretrain", "posttrain"))
+    assert dict(pre.weights)["WD"] == 3.0 and dict(post.weights)["WD"] == dict(st.weights)["WD"]
+    assert not pre.state_in_prompt and not post.state_in_prompt
+    assert q.make_task("dishes_in_sink").config.start_jitter == 0.2
+    assert q.make_task("laundry_in_basket").config.start_jitter == 0.0  # the TIAGo starts as before
 
 
 def test_bad_names_and_presets_raise():

@@ -190,3 +190,22 @@ def test_grasp_assist_takes_cloth_anywhere_over_it(name, offset, grabbed):
     action = task.hold_action(st.data).at[-1].set(1.0)  # close the gripper
     after, _ = task.decide(st, action)
     assert (int(after.held) == 0) == grabbed
+
+
+def test_start_jitter_varies_the_arm_start_and_the_expert_still_succeeds():
+    home = household.make("dishes_in_sink", image_size=8)
+    jit = household.make("dishes_in_sink", image_size=8, start_jitter=0.3)
+    keys = jax.random.split(jax.random.key(4), 6)
+    q0 = np.asarray(jax.vmap(home.initial)(keys)[1])[:, home.arm_qadr]
+    q1 = np.asarray(jax.vmap(jit.initial)(keys)[1])[:, jit.arm_qadr]
+    np.testing.assert_allclose(q0, np.broadcast_to(home.home, q0.shape), atol=1e-6)
+    off = q1 - home.home
+    assert np.all(np.abs(off) <= 0.3 + 1e-6) and off.std(0).min() > 0.05  # every joint moves, per episode
+    res = evaluate.run(
+        evaluate.EvalConfig(task="dishes_in_sink", n_episodes=4, video_episodes=0, image_size=8),
+        evaluate.expert_policy(jit),
+        task=jit,
+    )
+    assert res["rubric"]["success"].all()
+    with pytest.raises(ValueError, match="start_jitter"):
+        household.make("dishes_in_sink", image_size=8, start_jitter=0.9)
