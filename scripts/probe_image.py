@@ -1,0 +1,130 @@
+"""Does a trained main-job π0.5 look at the scene? Two tests on its own training frames.
+
+    python scripts/probe_image.py RUN_DIR [--task dishes_in_sink] [--tmax 2] [--examples 128]
+
+1. Loss: the post-trained model's FAST cross-entropy and flow MSE on early frames (t <= --tmax, the
+   arm still at its start) of the task's robot demos, drawn through the training loader, with the true
+   images, with every example's images taken from another example (another scene, same step of the
+   task), and with grey images. A model that uses the scene has a higher loss with another scene's
+   images; one whose loss does not move has learnt the task's average motion, not where the items are.
+2. First chunk: on the first frames of the first demos (the scenes it trained on), the end of the
+   predicted chunk (grasp-site target, xy) against the scripted expert's first target, next to the
+   error of always predicting the expert's mean target.
+
+Both use the run's own data, stats and tokenizers (CPU is fine: ~1 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+
+def loss_test(run: Path, task: str, tmax: int, n: int) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    import pi05
+    from pi05 import fast as fast_mod
+    from pi05.data.mixture import META_KEYS, collate
+    from pi05.train.losses import to_observation
+    from recipes import experiment, experiment_data, experiment_train
+    from recipes.experiment_preset import Preset
+
+    p = Preset.from_dict(json.loads((run / "preset.json").read_text()))
+    meta = json.loads((run / "data" / "meta.json").read_text())
+    stats = json.loads((run / "tokenizers" / "stats.json").read_text())
+    fast = fast_mod.load(run / "tokenizers" / "fast")
+    st = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
+    cfg = experiment_train.model_config(p, head="pi05")
+    layout = experiment_train.prompt_layout(p)
+    srcs = experiment_data.sources(
+        run / "data", meta, horizon=cfg.action_horizon, kinds=st.kinds, weights=dict(st.weights),
+        opening_share=p.opening_share, task_weights=p.task_weights,
+    )  # fmt: skip
+    loader = experiment_train.make_loader(p, srcs, cfg, layout, stats, fast, st, seed=p.seed)
+    mix = loader.mixture
+    robot = {s.name for s in mix.sources if task in s.name and s.name.split("-")[0] in ("ME", "CE", "MM")}
+    exs, step = [], 0
+    while len(exs) < n and step < 20_000:
+        for i, s in enumerate(mix.draw(step)):
+            if mix.sources[int(s)].name not in robot:
+                continue
+            ex = mix.example(step, i, int(s))
+            if int(re.search(r"#t=(\d+)", ex.pop("where")).group(1)) <= tmax:
+                exs.append({k: v for k, v in ex.items() if k not in ("source", "kind")})
+        step += 1
+    if not exs:
+        raise SystemExit(f"no frames with t <= {tmax} from {sorted(robot)}")
+    b = loader.batch_transform(collate(exs[:n], ["probe"] * len(exs[:n])), 0)
+    b = jax.tree.map(jnp.asarray, {k: v for k, v in b.items() if k not in META_KEYS})
+    model = experiment_train.load_model(p, run / "train" / "pi05" / "posttrain")
+    m = b["actions"].shape[0]
+    noise = jax.random.normal(jax.random.key(0), b["actions"].shape)
+    time = jnp.full((m,), 0.5)
+
+    @jax.jit
+    def terms(images):
+        return pi05.loss_terms(
+            model, to_observation({**b, "images": images}), b["actions"], noise=noise, time=time
+        )
+
+    print(f"{task}: {m} frames with t <= {tmax} (sources {sorted(robot)})")
+    for name, images in (
+        ("true images", b["images"]),
+        ("another scene's", jax.tree.map(lambda x: jnp.roll(x, 1, 0), b["images"])),
+        ("grey", jax.tree.map(jnp.zeros_like, b["images"])),
+    ):
+        r = terms(images)
+        print(f"  {name:16s} FAST CE {float(r['ce'].mean()):.4f}   flow MSE {float(r['flow'].mean()):.4f}")
+
+
+def first_chunk(run: Path, task_name: str, n: int) -> None:
+    import jax
+
+    from embodiments.sim import host, household
+    from recipes import experiment_control, experiment_eval, experiment_latency
+
+    p, model, layout, stats = experiment_latency.load_run(run)
+    task = p.make_task(task_name, split="train")
+    if task.robot.holonomic_base:
+        raise SystemExit("the first-chunk test is for the static arm's grasp-site targets")
+    pol = experiment_eval.VLAPolicy(
+        model, layout, stats, task, mode="hierarchical", state_in_prompt=p.proprio, preset=p,
+        chunk=p.action_horizon,
+    )  # fmt: skip
+    # The demos' own scenes: `experiment_data` seeds each task's demos so.
+    keys = jax.random.split(jax.random.key(p.seed * 1000 + household.names().index(task_name)), n)
+    state = host.HostSim(task).reset(keys)
+    lay, _, target = jax.vmap(task.initial)(keys)
+    prompts = [
+        task.prompt(jax.tree.map(lambda x, i=i: np.asarray(x[i]), lay), int(target[i])) for i in range(n)
+    ]
+    obs = {**jax.jit(jax.vmap(task.observe))(state), "prompt": prompts, "sim": state}
+    pred = np.mean([np.asarray(pol(obs, jax.random.key(s)))[:, -1, :2] for s in range(3)], 0)
+    expert = np.asarray(experiment_control.expert_policy(task)({"sim": state}, None))[:, 0, :2]
+    err = np.linalg.norm(pred - expert, axis=-1)
+    mean_err = np.linalg.norm(expert - expert.mean(0), axis=-1)
+    e = np.median(err) * 100
+    print(f"{task_name}: first chunk on {n} training scenes, |policy - expert| xy median {e:.1f} cm,")
+    print(f"  always the mean target: {np.median(mean_err) * 100:.1f} cm")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--task", default="dishes_in_sink")
+    ap.add_argument("--tmax", type=int, default=2)
+    ap.add_argument("--examples", type=int, default=128)
+    ap.add_argument("--scenes", type=int, default=32)
+    a = ap.parse_args()
+    loss_test(a.run, a.task, a.tmax, a.examples)
+    first_chunk(a.run, a.task, a.scenes)
+
+
+if __name__ == "__main__":
+    main()
