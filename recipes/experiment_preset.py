@@ -61,8 +61,8 @@ class Preset:
     task_opening_steps: dict[str, int] = dataclasses.field(default_factory=dict)
     opening_share: float = 0.5
     keep_done: int = 3  # idle "done" steps kept at the end of each demo
-    # The robot state as a model input (π0.5: discretised in the prompt; π0: its state vector). Off,
-    # the policy sees only images and text (README "main job": proprioception as a shortcut).
+    # The robot state in π0.5's prompt (discretised), in training and at evaluation. Off, π0.5 sees only
+    # images and text (README "main job": the state as a shortcut); π0's state vector is unaffected.
     proprio: bool = True
     # The Panda's (ME / CE tasks') start: home joints + uniform noise of this many radians per joint
     # (`TaskConfig.start_jitter`), in training and unseen scenes alike; 0 starts every episode at home.
