@@ -77,7 +77,7 @@ class TaskConfig:
         if self.horizon < 1:
             raise ValueError(f"TaskConfig.horizon: expected >= 1, got {self.horizon}")
         if not 0.0 <= self.start_jitter <= 0.5:
-            raise ValueError(f"TaskConfig.start_jitter: expected radians in [0, 0.5], got {self.start_jitter}")
+            raise ValueError(f"TaskConfig.start_jitter: expected 0-0.5 rad, got {self.start_jitter}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -242,6 +242,7 @@ class Task:
         if self.config.start_jitter > 0:
             j = self.config.start_jitter
             home = home + jax.random.uniform(jax.random.fold_in(k_place, 11), home.shape, minval=-j, maxval=j)
+            home = jnp.clip(home, self.arm_range[:, 0], self.arm_range[:, 1])  # within the joint limits
         qpos = qpos.at[self.arm_qadr].set(home)
         qpos = qpos.at[self.finger_qadr].set(self.robot.gripper_open)
         if len(self.fixed_qadr):
