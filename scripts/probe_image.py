@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 
-def loss_test(run: Path, task: str, tmax: int, n: int) -> None:
+def loss_test(run: Path, loaded, task: str, tmax: int, n: int) -> None:
     import jax
     import jax.numpy as jnp
 
@@ -33,15 +33,12 @@ def loss_test(run: Path, task: str, tmax: int, n: int) -> None:
     from pi05.data.mixture import META_KEYS, collate
     from pi05.train.losses import to_observation
     from recipes import experiment, experiment_data, experiment_train
-    from recipes.experiment_preset import Preset
 
-    p = Preset.from_dict(json.loads((run / "preset.json").read_text()))
+    p, model, layout, stats = loaded
     meta = json.loads((run / "data" / "meta.json").read_text())
-    stats = json.loads((run / "tokenizers" / "stats.json").read_text())
     fast = fast_mod.load(run / "tokenizers" / "fast")
     st = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
-    cfg = experiment_train.model_config(p, head="pi05")
-    layout = experiment_train.prompt_layout(p)
+    cfg = model.config
     srcs = experiment_data.sources(
         run / "data", meta, horizon=cfg.action_horizon, kinds=st.kinds, weights=dict(st.weights),
         opening_share=p.opening_share, task_weights=p.task_weights,
@@ -62,7 +59,6 @@ def loss_test(run: Path, task: str, tmax: int, n: int) -> None:
         raise SystemExit(f"no frames with t <= {tmax} from {sorted(robot)}")
     b = loader.batch_transform(collate(exs[:n], ["probe"] * len(exs[:n])), 0)
     b = jax.tree.map(jnp.asarray, {k: v for k, v in b.items() if k not in META_KEYS})
-    model = experiment_train.load_model(p, run / "train" / "pi05" / "posttrain")
     m = b["actions"].shape[0]
     noise = jax.random.normal(jax.random.key(0), b["actions"].shape)
     time = jnp.full((m,), 0.5)
@@ -83,13 +79,13 @@ def loss_test(run: Path, task: str, tmax: int, n: int) -> None:
         print(f"  {name:16s} FAST CE {float(r['ce'].mean()):.4f}   flow MSE {float(r['flow'].mean()):.4f}")
 
 
-def first_chunk(run: Path, task_name: str, n: int) -> None:
+def first_chunk(loaded, task_name: str, n: int) -> None:
     import jax
 
     from embodiments.sim import host, household
-    from recipes import experiment_control, experiment_eval, experiment_latency
+    from recipes import experiment_control, experiment_eval
 
-    p, model, layout, stats = experiment_latency.load_run(run)
+    p, model, layout, stats = loaded
     task = p.make_task(task_name, split="train")
     if task.robot.holonomic_base:
         raise SystemExit("the first-chunk test is for the static arm's grasp-site targets")
@@ -122,8 +118,11 @@ def main() -> None:
     ap.add_argument("--examples", type=int, default=128)
     ap.add_argument("--scenes", type=int, default=32)
     a = ap.parse_args()
-    loss_test(a.run, a.task, a.tmax, a.examples)
-    first_chunk(a.run, a.task, a.scenes)
+    from recipes import experiment_latency
+
+    loaded = experiment_latency.load_run(a.run)  # (preset, post-trained model, prompt layout, stats)
+    loss_test(a.run, loaded, a.task, a.tmax, a.examples)
+    first_chunk(loaded, a.task, a.scenes)
 
 
 if __name__ == "__main__":
