@@ -201,7 +201,12 @@ class Siglip(eqx.Module):
         self.pos_embedding = jr.normal(kpos, (1, cfg.num_patches, cfg.width), jnp.float32) / cfg.width**0.5
         self.blocks = eqx.filter_vmap(lambda k: EncoderBlock(cfg, key=k))(jr.split(kb, cfg.depth))
         self.encoder_norm = LayerNorm(cfg.width)
-        self.head = Linear(cfg.width, out_dim, key=kh, zero=True)
+        # LeCun-initialised, not zero as big_vision's classifier head (`head_zeroinit`) and openpi's
+        # init: a zero projection passes no gradient into the encoder until it has grown, and a VLA
+        # trained from scratch then learns to ignore the images (scripts/probe_learn.py: the main
+        # job's tiny model on its first frames, 1 500 steps, flow MSE with the true / another scene's
+        # images 0.060 / 0.151 with a zero head, 0.037 / 0.227 with this one). Loaded weights replace it.
+        self.head = Linear(cfg.width, out_dim, key=kh)
         self.patch_size, self.image_size, self.remat = p, cfg.image_size, remat
 
     def stem(self, images: Float[Array, "b s s 3"]) -> Float[Array, "b g g w"]:

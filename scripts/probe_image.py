@@ -24,14 +24,11 @@ from pathlib import Path
 import numpy as np
 
 
-def loss_test(run: Path, loaded, task: str, tmax: int, n: int) -> None:
-    import jax
-    import jax.numpy as jnp
-
-    import pi05
+def early_frames(run: Path, loaded, task: str, tmax: int, n: int, *, where: bool = False):
+    """``n`` frames with t <= ``tmax`` of the task's robot sources, drawn by the run's post-training
+    loader, as one transformed batch of numpy arrays (and each frame's ``episode#t=`` if ``where``)."""
     from pi05 import fast as fast_mod
     from pi05.data.mixture import META_KEYS, collate
-    from pi05.train.losses import to_observation
     from recipes import experiment, experiment_data, experiment_train
 
     p, model, layout, stats = loaded
@@ -46,37 +43,62 @@ def loss_test(run: Path, loaded, task: str, tmax: int, n: int) -> None:
     loader = experiment_train.make_loader(p, srcs, cfg, layout, stats, fast, st, seed=p.seed)
     mix = loader.mixture
     robot = {s.name for s in mix.sources if task in s.name and s.name.split("-")[0] in ("ME", "CE", "MM")}
-    exs, step = [], 0
-    while len(exs) < n and step < 20_000:
+    exs, wheres, step = [], [], 0
+    while len(exs) < n and step < 200_000:
         for i, s in enumerate(mix.draw(step)):
-            if mix.sources[int(s)].name not in robot:
+            if mix.sources[int(s)].name not in robot or len(exs) >= n:
                 continue
             ex = mix.example(step, i, int(s))
-            if int(re.search(r"#t=(\d+)", ex.pop("where")).group(1)) <= tmax:
+            w = ex.pop("where")
+            if int(re.search(r"#t=(\d+)", w).group(1)) <= tmax:
                 exs.append({k: v for k, v in ex.items() if k not in ("source", "kind")})
+                wheres.append(w.rsplit(" ", 1)[-1])
         step += 1
     if not exs:
         raise SystemExit(f"no frames with t <= {tmax} from {sorted(robot)}")
-    b = loader.batch_transform(collate(exs[:n], ["probe"] * len(exs[:n])), 0)
-    b = jax.tree.map(jnp.asarray, {k: v for k, v in b.items() if k not in META_KEYS})
-    m = b["actions"].shape[0]
+    parts = []
+    for j in range(0, len(exs), 256):  # the transform in pieces: one collated batch of n is slow
+        b = loader.batch_transform(collate(exs[j : j + 256], ["probe"] * len(exs[j : j + 256])), 0)
+        parts.append({k: v for k, v in b.items() if k not in META_KEYS})
+    import jax
+
+    b = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+    print(f"{task}: {len(exs)} frames with t <= {tmax} (sources {sorted(robot)})")
+    return (b, wheres) if where else b
+
+
+def loss_terms_with(model, b):
+    """FAST CE and flow MSE (means) with the batch's true images, another example's and grey ones."""
+    import jax
+    import jax.numpy as jnp
+
+    import pi05
+    from pi05.train.losses import to_observation
+
+    b = jax.tree.map(jnp.asarray, b)
     noise = jax.random.normal(jax.random.key(0), b["actions"].shape)
-    time = jnp.full((m,), 0.5)
+    time = jnp.full((b["actions"].shape[0],), 0.5)
 
     @jax.jit
     def terms(images):
-        return pi05.loss_terms(
-            model, to_observation({**b, "images": images}), b["actions"], noise=noise, time=time
-        )
+        obs = to_observation({**b, "images": images})
+        r = pi05.loss_terms(model, obs, b["actions"], noise=noise, time=time)
+        return r["ce"].mean(), r["flow"].mean()
 
-    print(f"{task}: {m} frames with t <= {tmax} (sources {sorted(robot)})")
-    for name, images in (
-        ("true images", b["images"]),
-        ("another scene's", jax.tree.map(lambda x: jnp.roll(x, 1, 0), b["images"])),
-        ("grey", jax.tree.map(jnp.zeros_like, b["images"])),
-    ):
-        r = terms(images)
-        print(f"  {name:16s} FAST CE {float(r['ce'].mean()):.4f}   flow MSE {float(r['flow'].mean()):.4f}")
+    return {
+        name: tuple(float(x) for x in terms(images))
+        for name, images in (
+            ("true", b["images"]),
+            ("other", jax.tree.map(lambda x: jnp.roll(x, 1, 0), b["images"])),
+            ("grey", jax.tree.map(jnp.zeros_like, b["images"])),
+        )
+    }
+
+
+def loss_test(run: Path, loaded, task: str, tmax: int, n: int) -> None:
+    b = early_frames(run, loaded, task, tmax, n)
+    for name, (ce, fl) in loss_terms_with(loaded[1], b).items():
+        print(f"  {name + ' images':16s} FAST CE {ce:.4f}   flow MSE {fl:.4f}")
 
 
 def first_chunk(loaded, task_name: str, n: int) -> None:
