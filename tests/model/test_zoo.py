@@ -151,3 +151,24 @@ def test_bfloat16_compute_stays_close_to_float32():
     loss32 = pi05.compute_loss(m, obs, actions(m), noise=noise, time=jnp.asarray([0.3, 0.7]))
     loss16 = pi05.compute_loss(bf16_model, obs, actions(m), noise=noise, time=jnp.asarray([0.3, 0.7]))
     np.testing.assert_allclose(loss16, loss32, rtol=0.05)
+
+
+def test_fresh_model_trains_its_vision_encoder():
+    """From scratch, the loss reaches the encoder's first layer at step 0: a zero-initialised SigLIP
+    head (big_vision's classifier init) would block it, and the VLA then learns to ignore the images."""
+    m = zoo.build(small().config, key=jr.key(0))  # the init as built (`small` fills zero tensors)
+    obs, act = observation(m), actions(m)
+    later = obs.token_mask & (jnp.arange(obs.tokens.shape[1])[None, :] >= 3)  # causal, with CE targets
+    obs = dataclasses.replace(obs, token_ar_mask=later, token_loss_mask=later)
+
+    def patch_grad(model):
+        def loss(model):
+            terms = pi05.loss_terms(model, obs, act, key=jr.key(2))
+            return jnp.mean(terms["ce"]) + jnp.mean(terms["flow"])
+
+        return float(jnp.abs(eqx.filter_grad(loss)(model).vision.patch_kernel).max())
+
+    assert float(jnp.abs(m.vision.head.kernel).max()) > 0
+    assert patch_grad(m) > 0
+    zero = eqx.tree_at(lambda t: t.vision.head.kernel, m, jnp.zeros_like(m.vision.head.kernel))
+    assert patch_grad(zero) == 0  # what the test guards against
