@@ -64,6 +64,10 @@ class Preset:
     # The robot state in π0.5's prompt (discretised), in training and at evaluation. Off, π0.5 sees only
     # images and text (README "main job": the state as a shortcut); π0's state vector is unaffected.
     proprio: bool = True
+    # With `proprio`: the probability that a training example's prompt leaves the state out
+    # (`pi05.data.transforms.Tokenize.state_dropout`), so the model must also find the items in the
+    # images; evaluation always gives the state.
+    state_dropout: float = 0.0
     # The Panda's (ME / CE tasks') start: home joints + uniform noise of this many radians per joint
     # (`TaskConfig.start_jitter`), in training and unseen scenes alike; 0 starts every episode at home.
     start_jitter: float = 0.0
@@ -138,6 +142,8 @@ class Preset:
                 f"Preset.action_dim: {self.control!r} control of these tasks needs at least {need} "
                 f"(the largest robot's action), got {self.action_dim}"
             )
+        if not 0.0 <= self.state_dropout < 1.0:
+            raise ValueError(f"Preset.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
         if not 1 <= self.execute <= self.action_horizon:
             raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
 

@@ -210,19 +210,31 @@ class Tokenize:
     - WD: ``layout.vqa`` (prompt: question or caption request, target: answer / caption).
 
     Also sets ``token_expert_mask``: the prefix only, so the flow expert never attends to FAST targets.
+
+    ``state_dropout``: the probability that a robot or HL example's prompt leaves its state out (drawn
+    per example from the loader's rng; training only). A model that always sees its state can predict
+    most of a demonstration by continuing the motion the state shows, and then never learns to find the
+    items in the images (`scripts/probe_image.py`); without the state it must look.
     """
 
     layout: Any
     fast: Any = None
     state_in_prompt: bool = True
     control_in_prompt: bool = True
+    state_dropout: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.state_dropout < 1.0:
+            raise ValueError(f"Tokenize.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
 
     def __call__(self, ex: Example, rng: np.random.Generator) -> Example:
         kind = Kind(ex.get("kind", "ME"))
         where = ex.get("where", "?")
         mask = ex.get("state_mask")
         state = None
-        if self.state_in_prompt and ex.get("embodiment") is not None and mask is not None and mask.any():
+        has_state = ex.get("embodiment") is not None and mask is not None and mask.any()
+        dropped = bool(self.state_dropout) and rng.random() < self.state_dropout
+        if self.state_in_prompt and has_state and not dropped:
             state = np.asarray(ex["state"])[mask]
         try:
             if kind == Kind.WD:

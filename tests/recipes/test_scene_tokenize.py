@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -75,3 +76,20 @@ def test_counter_is_thread_safe():
     for th in threads:
         th.join()
     assert c.counts() == {"a": 8000}
+
+
+def test_state_dropout_leaves_the_state_out_of_that_share_of_prompts():
+    base = _tok(8, max_len=96)
+    ex = _example()
+    ex["state"] = np.linspace(-0.9, 0.9, 12).astype(np.float32)  # 12 distinct state bins
+    with_state = base(ex, np.random.default_rng(0))["token_mask"].sum()
+    without = dataclasses.replace(base, state_in_prompt=False)(ex, np.random.default_rng(0))[
+        "token_mask"
+    ].sum()
+    assert with_state > without
+    half = dataclasses.replace(base, state_dropout=0.5)
+    lengths = [half(ex, np.random.default_rng(i))["token_mask"].sum() for i in range(400)]
+    dropped = np.mean([n == without for n in lengths])
+    assert set(lengths) == {with_state, without} and 0.4 < dropped < 0.6
+    with pytest.raises(ValueError, match="state_dropout"):
+        dataclasses.replace(base, state_dropout=1.0)
