@@ -40,7 +40,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
     import jax.random as jr
-    from probe_image import early_frames, loss_terms_with
+    from probe_image import early_frames, first_chunk, loss_terms_with
 
     from pi05.train import OptimConfig, TrainConfig, Trainer
     from pi05.train.losses import vla_loss
@@ -79,6 +79,7 @@ def main() -> None:
                 f"CE {r['true'][0]:.3f} / {r['other'][0]:.3f}  flow {r['true'][1]:.4f} / {r['other'][1]:.4f}",
                 flush=True,
             )
+    first_chunk((p, trainer.model(state), loaded[2], loaded[3]), a.task, 32)
 
 
 if __name__ == "__main__":
