@@ -2,6 +2,7 @@
 
     python scripts/probe_learn.py RUN_DIR [--task dishes_in_sink] [--tmax 2] [--steps 1500]
     python scripts/probe_learn.py RUN_DIR --zero-head     # the vision head as openpi initialises it
+    python scripts/probe_learn.py RUN_DIR --model '{"patch_size": 4}'   # another model size
 
 At the first control steps (t <= --tmax) the Panda is at its start in every scene, so its state tells
 nothing: the chunk depends on where the items are, which only the images show. This trains a fresh
@@ -19,6 +20,8 @@ since session 12 because of this test.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -34,6 +37,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--every", type=int, default=500)
     ap.add_argument("--zero-head", action="store_true", help="zero-initialise the SigLIP head (old init)")
+    ap.add_argument("--model", default="{}", help="JSON overrides of ModelSize")
     a = ap.parse_args()
 
     import equinox as eqx
@@ -60,7 +64,8 @@ def main() -> None:
         f"{n} training frames; {len(test['actions'])} of {int(held.sum())} held out; {len(unique)} episodes"
     )
 
-    model = zoo.build(experiment_train.model_config(p), key=jr.key(p.seed))
+    size = dataclasses.replace(p.model, **json.loads(a.model))
+    model = zoo.build(experiment_train.model_config(dataclasses.replace(p, model=size)), key=jr.key(p.seed))
     if a.zero_head:
         model = eqx.tree_at(lambda m: m.vision.head.kernel, model, jnp.zeros_like(model.vision.head.kernel))
     st = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
