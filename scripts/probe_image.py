@@ -101,7 +101,7 @@ def loss_test(run: Path, loaded, task: str, tmax: int, n: int) -> None:
         print(f"  {name + ' images':16s} FAST CE {ce:.4f}   flow MSE {fl:.4f}")
 
 
-def first_chunk(loaded, task_name: str, n: int) -> None:
+def first_chunk(loaded, task_name: str, n: int, mode: str = "hierarchical") -> None:
     import jax
 
     from embodiments.sim import host, household
@@ -112,7 +112,7 @@ def first_chunk(loaded, task_name: str, n: int) -> None:
     if task.robot.holonomic_base:
         raise SystemExit("the first-chunk test is for the static arm's grasp-site targets")
     pol = experiment_eval.VLAPolicy(
-        model, layout, stats, task, mode="hierarchical", state_in_prompt=p.proprio, preset=p,
+        model, layout, stats, task, mode=mode, state_in_prompt=p.proprio, preset=p,
         chunk=p.action_horizon,
     )  # fmt: skip
     # The demos' own scenes: `experiment_data` seeds each task's demos so.
@@ -128,7 +128,7 @@ def first_chunk(loaded, task_name: str, n: int) -> None:
     err = np.linalg.norm(pred - expert, axis=-1)
     mean_err = np.linalg.norm(expert - expert.mean(0), axis=-1)
     e = np.median(err) * 100
-    print(f"{task_name}: first chunk on {n} training scenes, |policy - expert| xy median {e:.1f} cm,")
+    print(f"{task_name}: first chunk ({mode}) on {n} training scenes, policy vs expert xy: median {e:.1f} cm;")
     print(f"  always the mean target: {np.median(mean_err) * 100:.1f} cm")
 
 
@@ -139,12 +139,13 @@ def main() -> None:
     ap.add_argument("--tmax", type=int, default=2)
     ap.add_argument("--examples", type=int, default=128)
     ap.add_argument("--scenes", type=int, default=32)
+    ap.add_argument("--mode", default="hierarchical", choices=("hierarchical", "flat"), help="first chunk's")
     a = ap.parse_args()
     from recipes import experiment_latency
 
     loaded = experiment_latency.load_run(a.run)  # (preset, post-trained model, prompt layout, stats)
     loss_test(a.run, loaded, a.task, a.tmax, a.examples)
-    first_chunk(loaded, a.task, a.scenes)
+    first_chunk(loaded, a.task, a.scenes, a.mode)
 
 
 if __name__ == "__main__":

@@ -84,7 +84,8 @@ def main() -> None:
                 f"CE {r['true'][0]:.3f} / {r['other'][0]:.3f}  flow {r['true'][1]:.4f} / {r['other'][1]:.4f}",
                 flush=True,
             )
-    first_chunk((p, trainer.model(state), loaded[2], loaded[3]), a.task, 32)
+    # flat: the model learnt robot frames' prompts only, no decoded subtask
+    first_chunk((p, trainer.model(state), loaded[2], loaded[3]), a.task, 32, mode="flat")
 
 
 if __name__ == "__main__":
