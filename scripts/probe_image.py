@@ -128,7 +128,7 @@ def first_chunk(loaded, task_name: str, n: int, mode: str = "hierarchical") -> N
     err = np.linalg.norm(pred - expert, axis=-1)
     mean_err = np.linalg.norm(expert - expert.mean(0), axis=-1)
     e = np.median(err) * 100
-    print(f"{task_name}: first chunk ({mode}) on {n} training scenes, policy vs expert xy: median {e:.1f} cm;")
+    print(f"{task_name}: first chunk ({mode}), {n} training scenes: policy vs expert xy {e:.1f} cm (median);")
     print(f"  always the mean target: {np.median(mean_err) * 100:.1f} cm")
 
 
