@@ -132,12 +132,18 @@ def first_chunk(loaded, task_name: str, n: int, mode: str = "hierarchical") -> N
     print(f"  always the mean target: {np.median(mean_err) * 100:.1f} cm")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def frame_args(doc: str, examples: int) -> argparse.ArgumentParser:
+    """The run directory and which first frames (task, t <= tmax, how many): both probes' arguments."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--task", default="dishes_in_sink")
     ap.add_argument("--tmax", type=int, default=2)
-    ap.add_argument("--examples", type=int, default=128)
+    ap.add_argument("--examples", type=int, default=examples)
+    return ap
+
+
+def main() -> None:
+    ap = frame_args(__doc__, 128)
     ap.add_argument("--scenes", type=int, default=32)
     ap.add_argument("--mode", default="hierarchical", choices=("hierarchical", "flat"), help="first chunk's")
     a = ap.parse_args()

@@ -19,21 +19,17 @@ since session 12 because of this test.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("run", type=Path)
-    ap.add_argument("--task", default="dishes_in_sink")
-    ap.add_argument("--tmax", type=int, default=2)
-    ap.add_argument("--examples", type=int, default=4096)
+    from probe_image import frame_args
+
+    ap = frame_args(__doc__, 4096)
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--every", type=int, default=500)
     ap.add_argument("--zero-head", action="store_true", help="zero-initialise the SigLIP head (old init)")
