@@ -10,7 +10,9 @@ model of the run's preset (π0.5 head, post-training's loss weights and learning
 such frames of the task's robot data (drawn by the run's loader) for --steps steps, and every
 --every steps prints its FAST CE and flow MSE on frames of held-out episodes (1 in 8, other scenes)
 with their true images and with another frame's images. A model that uses the scene has a lower loss
-with the true images; `scripts/probe_image.py` asks the same of a run's post-trained model.
+with the true images. At the end it runs `scripts/probe_image.py`'s first-chunk test, flat (this
+model never learnt subtasks): the end of its first chunk against the scripted expert's first target
+(the item) on 32 training scenes. `probe_image.py` asks the same of a run's post-trained model.
 
 `--zero-head` zero-initialises the SigLIP head (the projection into the decoder), as big_vision's
 classifier head and openpi's init do; pi05 initialises it like every other dense layer (LeCun normal)
