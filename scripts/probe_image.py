@@ -9,7 +9,8 @@
    images; one whose loss does not move has learnt the task's average motion, not where the items are.
 2. First chunk: on the first frames of the first demos (the scenes it trained on), the end of the
    predicted chunk (grasp-site target, xy) against the scripted expert's first target, next to the
-   error of always predicting the expert's mean target.
+   error of always predicting the expert's mean target. `--mode hierarchical` (default) decodes a
+   subtask first, as the evaluation does; `--mode flat` conditions on the task prompt alone.
 
 Both use the run's own data, stats and tokenizers (CPU is fine: ~1 min).
 """
