@@ -16,9 +16,9 @@ from recipes import zoo
 
 
 @functools.cache
-def small(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
-    """A dummy model at a small image size (4 patches per camera) with non-zero adaRMS gates."""
-    cfg = dataclasses.replace(
+def small_config(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
+    """The config of `small`: the dummy at a small image size (4 patches per camera), 2 layers."""
+    return dataclasses.replace(
         zoo.config(name),
         name=f"{name}-small",
         vision=siglip_preset("mu/14", image_size=image_size),
@@ -27,7 +27,11 @@ def small(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_
         action_horizon=horizon,
         max_token_len=max_token_len,
     )
-    model = zoo.build(cfg, key=jr.key(0))
+
+
+def small(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
+    """A dummy model at a small image size (4 patches per camera) with non-zero adaRMS gates."""
+    model = zoo.build(small_config(name, image_size, horizon, max_token_len), key=jr.key(0))
     # Zero-initialised tensors (adaRMS modulation, SigLIP head, biases, norm scales) would hide information
     # flow: give them values, as the oracle's generator did; the other tensors keep their init.
     leaves, treedef = jax.tree.flatten(model)

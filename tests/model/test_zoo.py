@@ -16,7 +16,7 @@ from pi05.gemma import GEMMA_PRESETS, gemma_preset
 from pi05.siglip import SIGLIP_PRESETS, siglip_preset
 from recipes import zoo
 
-from .helpers import actions, observation, small
+from .helpers import actions, observation, small, small_config
 
 
 def gemma_stream_params(c, adaptive_cond=None):
@@ -156,17 +156,18 @@ def test_bfloat16_compute_stays_close_to_float32():
 def test_fresh_model_trains_its_vision_encoder():
     """From scratch, the loss reaches the encoder's first layer at step 0: a zero-initialised SigLIP
     head (big_vision's classifier init) would block it, and the VLA then learns to ignore the images."""
-    m = zoo.build(small().config, key=jr.key(0))  # the init as built (`small` fills zero tensors)
+    m = zoo.build(small_config(), key=jr.key(0))  # the init as built (`small` fills zero tensors)
     obs, act = observation(m), actions(m)
     later = obs.token_mask & (jnp.arange(obs.tokens.shape[1])[None, :] >= 3)  # causal, with CE targets
     obs = dataclasses.replace(obs, token_ar_mask=later, token_loss_mask=later)
 
-    def patch_grad(model):
-        def loss(model):
-            terms = pi05.loss_terms(model, obs, act, key=jr.key(2))
-            return jnp.mean(terms["ce"]) + jnp.mean(terms["flow"])
+    @eqx.filter_jit
+    @eqx.filter_grad
+    def grads(model):
+        terms = pi05.loss_terms(model, obs, act, key=jr.key(2))
+        return jnp.mean(terms["ce"]) + jnp.mean(terms["flow"])
 
-        return float(jnp.abs(eqx.filter_grad(loss)(model).vision.patch_kernel).max())
+    patch_grad = lambda model: float(jnp.abs(grads(model).vision.patch_kernel).max())
 
     assert float(jnp.abs(m.vision.head.kernel).max()) > 0
     assert patch_grad(m) > 0
