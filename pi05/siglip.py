@@ -203,7 +203,7 @@ class Siglip(eqx.Module):
         self.encoder_norm = LayerNorm(cfg.width)
         # LeCun-initialised, not zero as big_vision's classifier head (`head_zeroinit`) and openpi's
         # init: a zero projection passes no gradient into the encoder until it has grown, and a VLA
-        # trained from scratch then learns to ignore the images (scripts/probe_learn.py: the main
+        # trained from scratch then learns to ignore the images (scripts/probe_learn.py's test: the main
         # job's tiny model on its first frames, 1 500 steps, flow MSE with the true / another scene's
         # images 0.060 / 0.151 with a zero head, 0.037 / 0.227 with this one). Loaded weights replace it.
         self.head = Linear(cfg.width, out_dim, key=kh)

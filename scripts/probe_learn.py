@@ -68,9 +68,8 @@ def main() -> None:
         model = eqx.tree_at(lambda m: m.vision.head.kernel, model, jnp.zeros_like(model.vision.head.kernel))
     st = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
     optim = OptimConfig(peak_lr=p.lr, end_lr=p.lr / 10, warmup_steps=20, decay_steps=a.steps, ema_decay=None)
-    trainer = Trainer(
-        model, vla_loss(ce_weight=st.ce_weight, flow_weight=st.flow_weight), TrainConfig(optim=optim)
-    )
+    loss = vla_loss(ce_weight=st.ce_weight, flow_weight=st.flow_weight)
+    trainer = Trainer(model, loss, TrainConfig(optim=optim, seed=p.seed))
     state, t0 = trainer.init(), time.time()
     for k in range(1, a.steps + 1):
         state, metrics = trainer.step(state, take(rng.choice(n, p.batch_size, replace=False)))

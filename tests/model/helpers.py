@@ -15,7 +15,6 @@ from pi05.siglip import siglip_preset
 from recipes import zoo
 
 
-@functools.cache
 def small_config(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
     """The config of `small`: the dummy at a small image size (4 patches per camera), 2 layers."""
     return dataclasses.replace(
@@ -29,6 +28,7 @@ def small_config(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 
     )
 
 
+@functools.cache
 def small(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
     """A dummy model at a small image size (4 patches per camera) with non-zero adaRMS gates."""
     model = zoo.build(small_config(name, image_size, horizon, max_token_len), key=jr.key(0))
