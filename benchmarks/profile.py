@@ -103,6 +103,12 @@ def profile(fn, args, calls: int) -> dict:
             for _ in range(calls):
                 common.sync(fn(*args))
         events, lines = device_events(Path(d))
+    return summarise(events, lines, calls, wall)
+
+
+def summarise(events: list[tuple[str, float]], lines: list[str], calls: int, wall_ms: float) -> dict:
+    """Per call: device busy time, kernels, time by kind and the 25 costliest kernels of a trace of
+    ``calls`` calls (`device_events`); ``wall_ms`` is the untraced wall time per call."""
     per_kernel = collections.defaultdict(lambda: [0.0, 0])
     per_kind = collections.defaultdict(float)
     for name, us in events:
@@ -112,7 +118,7 @@ def profile(fn, args, calls: int) -> dict:
     busy = sum(v[0] for v in per_kernel.values()) / 1e3
     top = sorted(per_kernel.items(), key=lambda kv: -kv[1][0])[:25]
     return {
-        "wall_ms": wall,
+        "wall_ms": wall_ms,
         "device_busy_ms": busy,
         "kernels_per_call": sum(v[1] for v in per_kernel.values()) / calls,
         "by_kind_ms": dict(sorted(per_kind.items(), key=lambda kv: -kv[1])),

@@ -85,6 +85,13 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--ce-chunk", type=int, default=None, help="positions per CE logits chunk (pi05.vla.CE_CHUNK)"
     )
+    p.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also trace N more steps: device time per step by kernel kind (benchmarks/profile.py's table)",
+    )
     p.add_argument("--tag", default="")
 
 
@@ -128,6 +135,27 @@ def train_config(args) -> TrainConfig:
         train_only=(r"^(a|b)\.\d+$",) if args.lora else None,
         grads_in_compute_dtype=args.bf16_grads,
     )
+
+
+def profile_steps(trainer, state, placed, n: int, wall_s: float) -> tuple[dict, object]:
+    """Trace ``n`` training steps; where the device time of a step goes (`profile.summarise`)."""
+    import tempfile
+    from pathlib import Path
+
+    try:
+        from benchmarks import profile as kernels
+    except ImportError:  # run as a script: benchmarks/ is on sys.path before the standard library
+        import profile as kernels  # type: ignore[no-redef]
+
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(n):
+                state, m = trainer.step(state, placed)
+                common.sync(m["loss"])
+        events, lines = kernels.device_events(Path(d))
+    r = kernels.summarise(events, lines, n, wall_s * 1e3)
+    kernels.show("train step", r)
+    return r, state
 
 
 def main():
@@ -203,6 +231,8 @@ def main():
         ("loss", f"{float(m['loss']):.3f}"),
     ]
     print(common.table(rows))
+    if args.profile:
+        res["profile"], state = profile_steps(trainer, state, placed, args.profile, step_s)
     mode = "lora" if args.lora else "full"
     print("saved", common.save(f"train_step_{mode}_{jax.devices()[0].platform}{args.tag}", res))
 
