@@ -402,6 +402,16 @@ def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) ->
     targets = obs.tokens[:, 1:]
     m = (obs.token_loss_mask & obs.token_mask)[:, 1:].astype(jnp.float32)
     b, n, d = text_out.shape
+
+    def nll(x, t, w):  # [B, C, D] -> [B]: weighted negative log-likelihood of the targets
+        # logsumexp - target logit, the target picked by a comparison with an iota rather than a
+        # gather: the gather's gradient is a scatter (and a transposed copy of the logits' gradient),
+        # ~20 % of the main job's CPU train step; the comparison's is elementwise.
+        logits = model.llm.embedder.logits(x)
+        hit = jax.lax.broadcasted_iota(t.dtype, logits.shape, logits.ndim - 1) == t[..., None]
+        target = jnp.sum(jnp.where(hit, logits, 0.0), axis=-1)
+        return jnp.sum((jax.nn.logsumexp(logits, axis=-1) - target) * w, axis=1)
+
     chunk = min(CE_CHUNK, n)
     pad = (-n) % chunk
     if pad:
@@ -415,10 +425,7 @@ def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) ->
         m.reshape(b, k, chunk).swapaxes(0, 1),
     )
 
-    @jax.checkpoint
-    def chunk_nll(x, t, w):
-        logp = jax.nn.log_softmax(model.llm.embedder.logits(x), axis=-1)
-        return jnp.sum(-jnp.take_along_axis(logp, t[..., None], axis=-1)[..., 0] * w, axis=1)
+    chunk_nll = jax.checkpoint(nll)
 
     def body(total, inputs):
         return total + chunk_nll(*inputs), None

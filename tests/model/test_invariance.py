@@ -260,21 +260,48 @@ def test_same_noise_same_actions_and_prefix_mask():
     assert prefix.tokens.shape[1] == m.config.prefix_len
 
 
-def test_chunked_cross_entropy_equals_direct():
-    from pi05 import vla
-
-    m = small(max_token_len=16)
-    obs = with_targets(observation(m), start=3, stop=15)
-    _, prefix_out, _ = _prefill(m, obs)
+def _direct_ce(m, obs, prefix_out):
+    """Cross-entropy the plain way: [B, L, V] log-softmax and a gather of the targets."""
     logp = jax.nn.log_softmax(m.llm.embedder.logits(prefix_out[:, -16:][:, :-1]), axis=-1)
     nll = -jnp.take_along_axis(logp, obs.tokens[:, 1:, None], axis=-1)[..., 0]
     w = (obs.token_loss_mask & obs.token_mask)[:, 1:].astype(jnp.float32)
-    direct = jnp.sum(nll * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+    return jnp.sum(nll * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+
+
+def _chunked_ce(m, obs, prefix_out):
+    from pi05 import vla
+
     old = vla.CE_CHUNK
     try:
         vla.CE_CHUNK = 4  # 15 positions: 4 chunks, the last one padded
-        chunked = vla.token_ce(m, obs, prefix_out)
+        return vla.token_ce(m, obs, prefix_out)
     finally:
         vla.CE_CHUNK = old
+
+
+def test_chunked_cross_entropy_equals_direct():
+    m = small(max_token_len=16)
+    obs = with_targets(observation(m), start=3, stop=15)
+    _, prefix_out, _ = _prefill(m, obs)
+    direct = _direct_ce(m, obs, prefix_out)
     assert float(direct[0]) > 0 and float(direct[1]) == 0.0
-    np.testing.assert_allclose(chunked, direct, rtol=1e-5)
+    np.testing.assert_allclose(_chunked_ce(m, obs, prefix_out), direct, rtol=1e-5)
+
+
+def test_chunked_cross_entropy_has_the_direct_gradient():
+    """`token_ce` picks the target logit by comparison, not by a gather: the same gradients."""
+    m = small(max_token_len=16)
+    obs = with_targets(observation(m), start=3, stop=15)
+    _, prefix_out, _ = _prefill(m, obs)
+
+    def grads(ce):
+        f = lambda e, x: jnp.sum(ce(eqx.tree_at(lambda mm: mm.llm.embedder, m, e), obs, x))
+        return eqx.filter_grad(f)(m.llm.embedder, prefix_out), jax.grad(f, argnums=1)(
+            m.llm.embedder, prefix_out
+        )
+
+    (ge_c, gx_c), (ge_d, gx_d) = grads(_chunked_ce), grads(_direct_ce)
+    for a, b in zip(jax.tree.leaves(ge_c), jax.tree.leaves(ge_d), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(gx_c, gx_d, rtol=1e-4, atol=1e-7)
+    assert float(jnp.abs(gx_d).max()) > 0
