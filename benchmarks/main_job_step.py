@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> dict:
     from pi05 import fast as fast_mod
     from pi05.train import OptimConfig, TrainConfig, Trainer
     from pi05.train.losses import vla_loss
-    from recipes import experiment, experiment_data, experiment_train, zoo
+    from recipes import experiment, experiment_train, zoo
 
     p = experiment.Preset.from_dict(json.loads((args.run / "preset.json").read_text()))
     meta = json.loads((args.run / "data" / "meta.json").read_text())
@@ -49,17 +49,7 @@ def main(argv: list[str] | None = None) -> dict:
     fast = fast_mod.load(args.run / "tokenizers" / "fast")
     st = experiment._stage_for(experiment.variant("pi05"), args.stage, p)
     cfg = experiment_train.model_config(p)
-    srcs = experiment_data.sources(
-        args.run / "data",
-        meta,
-        horizon=cfg.action_horizon,
-        kinds=st.kinds,
-        weights=dict(st.weights),
-        opening_share=p.opening_share,
-        task_weights=p.task_weights,
-    )
-    layout = experiment_train.prompt_layout(p)
-    loader = experiment_train.make_loader(p, srcs, cfg, layout, stats, fast, st, seed=p.seed)
+    loader = experiment_train.stage_loader(p, st, cfg, args.run / "data", meta, stats, fast)
     it = loader.iterate(0)
     batches = [next(it)[1] for _ in range(8)]  # as training sees them (image pipeline included)
     it.close()

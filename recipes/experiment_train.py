@@ -164,6 +164,27 @@ def make_loader(preset, sources, cfg, layout, stats, fast, stage, *, seed: int, 
     )
 
 
+def stage_loader(
+    preset, stage, cfg, data_dir: Path, data_meta: dict, stats, fast, *, episode_cache=None, flow_only=None
+):
+    """The loader a stage trains on: the run's sources of the stage's kinds and weights
+    (`recipes.experiment_data.sources`) through `make_loader`, with the preset's seed."""
+    from recipes import experiment_data
+
+    srcs = experiment_data.sources(
+        data_dir,
+        data_meta,
+        horizon=cfg.action_horizon,
+        kinds=stage.kinds,
+        weights=dict(stage.weights),
+        opening_share=preset.opening_share,
+        task_weights=preset.task_weights,
+        episode_cache=episode_cache,
+    )
+    layout = prompt_layout(preset)
+    return make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed, flow_only=flow_only)
+
+
 def train_stage(
     preset,
     stage,
@@ -186,25 +207,16 @@ def train_stage(
     from pi05.train import LoopConfig, OptimConfig, TrainConfig, Trainer, fit
     from pi05.train.filters import reinit
     from pi05.train.losses import vla_loss
-    from recipes import experiment_data, zoo
+    from recipes import zoo
 
     done = out_dir / "summary.json"
     if done.exists():
         return json.loads(done.read_text())
     cfg = model_config(preset, head="pi0" if stage.name == "pi0" else "pi05")
-    layout = prompt_layout(preset)
-    srcs = experiment_data.sources(
-        data_dir,
-        data_meta,
-        horizon=cfg.action_horizon,
-        kinds=stage.kinds,
-        weights=dict(stage.weights),
-        opening_share=preset.opening_share,
-        task_weights=preset.task_weights,
-        episode_cache=episode_cache,
-    )
     flow_only = FlowOnlyCounter()
-    loader = make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed, flow_only=flow_only)
+    loader = stage_loader(
+        preset, stage, cfg, data_dir, data_meta, stats, fast, episode_cache=episode_cache, flow_only=flow_only
+    )
     key = jr.key(preset.seed)
     model = zoo.build(cfg, key=key)
     if init_from is not None:

@@ -30,18 +30,14 @@ def early_frames(run: Path, loaded, task: str, tmax: int, n: int, *, where: bool
     loader, as one transformed batch of numpy arrays (and each frame's ``episode#t=`` if ``where``)."""
     from pi05 import fast as fast_mod
     from pi05.data.mixture import META_KEYS, collate
-    from recipes import experiment, experiment_data, experiment_train
+    from recipes import experiment, experiment_train
 
-    p, model, layout, stats = loaded
+    p, model, _, stats = loaded
     meta = json.loads((run / "data" / "meta.json").read_text())
     fast = fast_mod.load(run / "tokenizers" / "fast")
     st = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
     cfg = model.config
-    srcs = experiment_data.sources(
-        run / "data", meta, horizon=cfg.action_horizon, kinds=st.kinds, weights=dict(st.weights),
-        opening_share=p.opening_share, task_weights=p.task_weights,
-    )  # fmt: skip
-    loader = experiment_train.make_loader(p, srcs, cfg, layout, stats, fast, st, seed=p.seed)
+    loader = experiment_train.stage_loader(p, st, cfg, run / "data", meta, stats, fast)
     mix = loader.mixture
     robot = {s.name for s in mix.sources if task in s.name and s.name.split("-")[0] in ("ME", "CE", "MM")}
     exs, wheres, step = [], [], 0
