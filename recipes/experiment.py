@@ -95,6 +95,15 @@ def _stage_for(v: Variant, stage_name: str, p: Preset | None = None) -> stage_re
     return st
 
 
+def evaluated_without_training(variants: list[Variant], eval_dir: Path) -> list[str]:
+    """Variants whose ``eval/<name>.json`` exists and whose model no other variant of this run shares
+    (`Variant.train_id`): the run reads their results back and trains them not at all. A comparison can
+    then be added to a finished run, or run on a GPU call of its own with the finished variants' JSON
+    copied in, without training those again."""
+    shared = {v.train_id for v in variants if v.train_id and not (eval_dir / f"{v.name}.json").exists()}
+    return [v.name for v in variants if (eval_dir / f"{v.name}.json").exists() and v.name not in shared]
+
+
 class Timer:
     """Stage timings for the report (persisted, so a resumed run keeps the first run's numbers)."""
 
@@ -276,8 +285,12 @@ def run(
         results[v.name] = res
         timer.record(f"4 eval {v.name}", time.perf_counter() - t0, f"{len(tasks)} tasks x {p.eval_episodes}")
 
+    skip = evaluated_without_training(variants, run_dir / "eval")
+    if skip:
+        say(f"already evaluated, not trained again: {', '.join(skip)}")
     for v in variants:
-        train(v)
+        if v.name not in skip:
+            train(v)
         evaluate_variant(v)
 
     experiment_eval.comparison_figure(results, run_dir / "figures" / "comparison.png")

@@ -98,6 +98,17 @@ def test_main_job_resumes_without_redoing_stages(short_run):
     assert (out / "train/pi05/posttrain/model.eqx").stat().st_mtime == mtime
 
 
+def test_evaluated_variants_are_not_trained_again(tmp_path):
+    vs = [experiment.variant(n) for n in ("pi05", "random", "pi0", "implicit-HL")]
+    assert experiment.evaluated_without_training(vs, tmp_path) == []
+    (tmp_path / "pi05.json").write_text("{}")
+    (tmp_path / "random.json").write_text("{}")
+    # implicit-HL is not evaluated yet and needs pi05's model: pi05 trains (resumes) after all
+    assert experiment.evaluated_without_training(vs, tmp_path) == ["random"]
+    (tmp_path / "implicit-HL.json").write_text("{}")
+    assert experiment.evaluated_without_training(vs, tmp_path) == ["pi05", "random", "implicit-HL"]
+
+
 def test_latency_modes_on_the_trained_run(short_run):
     """`pi05 latency` on the short run: every mode, the same scenes, stalls only where they belong."""
     from recipes import experiment_latency
