@@ -10,10 +10,11 @@
 # second run on the same warm machine skips them.
 #
 # Steps (results in benchmarks/results/<name>.json):
-#   1. inference_gpu_s8: sample_actions b1 + hierarchical infer, unrolled, fused layout  (~400 s cold)
-#   2. profile_gpu_s8:   kernel tables of that sample_actions and of the prefill alone  (~100 s)
-#   3. train_step_full_gpu_s8: full FT b32, cuDNN, bf16 optimizer state, remat full, and a
+#   1. train_step_full_gpu_s14: full FT b32, cuDNN, bf16 optimizer state, remat full, and a
 #      profile of 2 more steps (device time by kernel kind)                              (~130 s)
+#   2. inference_gpu_s14: sample_actions b1, unrolled, fused layout, XLA's default flags   (~200 s cold)
+#   3. inference_gpu_s14_nocb: the same with XLA's command buffers (CUDA graphs) off, to see what
+#      they do for a call of ~4 000 small kernels                                         (~200 s cold)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -37,8 +38,9 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step inference_gpu_s8 300 python benchmarks/inference.py --unroll --batches 1 --tag _s8
-step profile_gpu_s8 120 python benchmarks/profile.py --layers unstacked --fns sample_actions,prefill --calls 5 --tag _s8
-step train_step_full_gpu_s8 130 python benchmarks/train_step.py --steps 5 --no-ema --attn cudnn \
-  --mu-bf16 --nu-bf16 --bf16-grads --profile 2 --tag _s8
+step train_step_full_gpu_s14 130 python benchmarks/train_step.py --steps 5 --no-ema --attn cudnn \
+  --mu-bf16 --nu-bf16 --bf16-grads --profile 2 --tag _s14
+step inference_gpu_s14 180 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s14
+XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=" \
+  step inference_gpu_s14_nocb 180 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s14_nocb
 for s in "${skipped[@]}"; do echo "skipped: $s"; done
