@@ -85,7 +85,7 @@ def _check_chunk(chunk, batch: int, execute: int, action_dim: int):
 
 
 def _obs(task, state, prompts):
-    obs = jax.vmap(task.observe)(state)
+    obs = task.observe_batch(state)
     return {**obs, "prompt": prompts, "sim": state}
 
 
@@ -93,7 +93,7 @@ def _obs(task, state, prompts):
 def _host_fns(task: Task) -> tuple[Callable, Callable]:
     """The host backend's jitted batch observation and rubric, compiled once per task object (the
     evaluator runs the same task for every variant and latency mode)."""
-    return jax.jit(jax.vmap(task.observe)), jax.jit(jax.vmap(task.rubric))
+    return jax.jit(task.observe_batch), jax.jit(jax.vmap(task.rubric))
 
 
 def run(

@@ -71,6 +71,10 @@ class Preset:
     # The Panda's (ME / CE tasks') start: home joints + uniform noise of this many radians per joint
     # (`TaskConfig.start_jitter`), in training and unseen scenes alike; 0 starts every episode at home.
     start_jitter: float = 0.0
+    # The wrist camera as a second image (π0.5's robots have one); False: the base / head camera only,
+    # in the simulation (half the ray casting of demos and evaluation) and in the model (half the
+    # image tokens).
+    wrist_camera: bool = True
     model: ModelSize = dataclasses.field(default_factory=ModelSize)
     # Layers and flow steps as straight-line code instead of `lax.scan` (`VLAConfig.unroll`): the tiny
     # preset's CPU train step is ~10 % faster unrolled; weights and results are the same either way.
@@ -184,6 +188,7 @@ class Preset:
             image_size=self.image_size,
             palette=self.palette,
             subtask_where=name in self.subtask_where,
+            wrist_camera=self.wrist_camera,
             **({"start_jitter": self.start_jitter} if self.start_jitter and kind in ("ME", "CE") else {}),
             **overrides,
         )

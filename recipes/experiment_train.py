@@ -58,7 +58,7 @@ def model_config(preset, *, head: str = "pi05"):
         expert=stream(m.expert_width, m.expert_mlp_dim),
         head=Pi05HeadConfig(action_dim=a) if head == "pi05" else Pi0HeadConfig(action_dim=a, state_dim=a),
         vocab_size=1024,
-        cameras=CAMERAS,
+        cameras=CAMERAS if preset.wrist_camera else CAMERAS[:1],
         max_token_len=preset.max_token_len,
         unroll=preset.unroll,
         action_horizon=preset.action_horizon,

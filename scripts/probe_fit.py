@@ -94,7 +94,7 @@ def rollout(run: Path, name: str, steps: int, scenes: int) -> None:
     prompts = [
         task.prompt(jax.tree.map(lambda x, i=i: np.asarray(x[i]), lay), int(target[i])) for i in range(scenes)
     ]
-    observe = jax.jit(jax.vmap(task.observe))
+    observe = jax.jit(task.observe_batch)
     np.set_printoptions(precision=2, suppress=True)
     for c in range(-(-steps // p.execute)):
         chunk = np.asarray(pol({**observe(state), "prompt": prompts, "sim": state}, jax.random.key(c)))

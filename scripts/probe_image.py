@@ -119,7 +119,7 @@ def first_chunk(loaded, task_name: str, n: int, mode: str = "hierarchical") -> N
     prompts = [
         task.prompt(jax.tree.map(lambda x, i=i: np.asarray(x[i]), lay), int(target[i])) for i in range(n)
     ]
-    obs = {**jax.jit(jax.vmap(task.observe))(state), "prompt": prompts, "sim": state}
+    obs = {**jax.jit(task.observe_batch)(state), "prompt": prompts, "sim": state}
     pred = np.mean([np.asarray(pol(obs, jax.random.key(s)))[:, -1, :2] for s in range(3)], 0)
     expert = np.asarray(experiment_control.expert_policy(task)({"sim": state}, None))[:, 0, :2]
     err = np.linalg.norm(pred - expert, axis=-1)

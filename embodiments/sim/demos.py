@@ -43,7 +43,7 @@ def rollout(
     """
     sim = host.HostSim(task)
     act = jax.jit(jax.vmap(expert))
-    observe = jax.jit(jax.vmap(task.observe))
+    observe = jax.jit(task.observe_batch)
     state = sim.reset(jax.random.split(jax.random.key(seed), n))
     if target is not None:
         if target.shape != (n,):

@@ -29,6 +29,9 @@ from mujoco import mjx
 
 from embodiments.sim import render, robots, scene
 
+# Scenes per group of `Task.observe_batch` on the CPU (2 and 4 were fastest for 64 scenes of 32 px).
+CPU_OBSERVE_GROUP = 4
+
 
 def lenient(fn):
     """MJX is not written for strict dtype / rank promotion (which our tests switch on)."""
@@ -68,6 +71,9 @@ class TaskConfig:
     # home). With one start pose the hand's position alone tells a policy which way a demo is heading
     # (a straight line from home to the item), so it can copy the state instead of looking.
     start_jitter: float = 0.0
+    # Render the wrist camera too (the robot's two cameras); False: the base (fixed / head) camera
+    # only, half the ray casting, and `Task.cameras` lists that one.
+    wrist_camera: bool = True
 
     def __post_init__(self):
         if self.palette not in ("random", "fixed"):
@@ -125,9 +131,8 @@ class Task:
         jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
         aid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)
         bid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
-        self.cams = {
-            c: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in (r.base_camera, r.wrist_camera)
-        }
+        shown = (r.base_camera, r.wrist_camera) if config.wrist_camera else (r.base_camera,)
+        self.cams = {c: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in shown}
         arm = ([r.torso_joint] if r.torso_joint else []) + list(r.arm_joints)
         self.arm_qadr = np.array([m.jnt_qposadr[jid(j)] for j in arm])
         self.arm_dadr = np.array([m.jnt_dofadr[jid(j)] for j in arm])
@@ -435,6 +440,15 @@ class Task:
     @lenient
     def observe(self, state: State) -> dict:
         return {"images": self.images(state), "state": self.proprio(state)}
+
+    def observe_batch(self, state: State) -> dict:
+        """`observe` of a batch of states (leading axis). On an accelerator a `vmap`; on the CPU a
+        `lax.map` over groups of `CPU_OBSERVE_GROUP` scenes, whose ray-cast temporaries ([rays, geoms]
+        per scene) stay in cache: about 2x faster than one `vmap` over 64 scenes on 2 cores, and
+        bit-equal (tests/sim/test_tasks.py)."""
+        if jax.default_backend() != "cpu":
+            return jax.vmap(self.observe)(state)
+        return jax.lax.map(self.observe, state, batch_size=CPU_OBSERVE_GROUP)
 
     # ----- rubric -----------------------------------------------------------------------------
     def item_pos(self, state: State) -> Float[Array, "n 3"]:

@@ -298,6 +298,24 @@ def test_presets_build_their_models():
     assert small > 10 * tiny
 
 
+def test_without_the_wrist_camera_the_scene_and_the_model_see_the_base_camera_only():
+    import jax
+
+    from embodiments.sim import host
+    from recipes import experiment_train
+
+    p = dataclasses.replace(experiment.preset("tiny"), wrist_camera=False, image_size=16)
+    assert experiment_train.model_config(p).cameras == ("base_0_rgb",)
+    assert experiment_train.model_config(experiment.preset("tiny")).cameras == ("base_0_rgb", "left_wrist_0_rgb")
+    for name in ("dishes_in_sink", "laundry_in_basket"):
+        task = p.make_task(name)
+        assert task.cameras == (task.robot.base_camera,) == ("base_0_rgb",)
+        obs = jax.jit(task.observe_batch)(host.HostSim(task).reset(jax.random.split(jax.random.key(0), 2)))
+        assert set(obs["images"]) == {"base_0_rgb"} and obs["images"]["base_0_rgb"].shape == (2, 16, 16, 3)
+    both = dataclasses.replace(p, wrist_camera=True).make_task("dishes_in_sink")
+    assert both.cameras == ("base_0_rgb", "left_wrist_0_rgb")
+
+
 def test_scene_web_items_render_fresh_scenes():
     from embodiments.sim import household
 

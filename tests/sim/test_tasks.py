@@ -209,3 +209,15 @@ def test_start_jitter_varies_the_arm_start_and_the_expert_still_succeeds():
     assert res["rubric"]["success"].all()
     with pytest.raises(ValueError, match="start_jitter"):
         household.make("dishes_in_sink", image_size=8, start_jitter=0.9)
+
+
+def test_observe_batch_equals_vmap_of_observe():
+    """The CPU's grouped `lax.map` (a batch of 6: one group short) gives the vmap's images and state."""
+    t = task("dishes_in_sink")
+    state = host.HostSim(t).reset(jax.random.split(jax.random.key(3), 6))
+    want = jax.jit(jax.vmap(t.observe))(state)
+    got = jax.jit(t.observe_batch)(state)
+    assert jax.tree.structure(want) == jax.tree.structure(got)
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(np.std(np.asarray(got["images"]["base_0_rgb"]))) > 0.01  # a real image, not a constant
