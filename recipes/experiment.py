@@ -91,7 +91,9 @@ def _stage_for(v: Variant, stage_name: str, p: Preset | None = None) -> stage_re
         weights.update(p.pretrain_weights)
     st = dataclasses.replace(st, kinds=kinds, weights=tuple(weights.items()))
     if p is not None and not p.proprio:
-        st = dataclasses.replace(st, state_in_prompt=False)
+        # π0's stage never writes the state into the prompt (it takes a state vector), whatever the task
+        keep = tuple(p.proprio_tasks) if st.state_in_prompt else ()
+        st = dataclasses.replace(st, state_in_prompt=False, state_tasks=keep)
     return st
 
 
@@ -256,7 +258,7 @@ def run(
                     stats,
                     task,
                     mode=v.inference,
-                    state_in_prompt=v.train != ("pi0",) and p.proprio,
+                    state_in_prompt=v.train != ("pi0",) and p.state_in_prompt_for(name),
                     preset=p,
                 )
             cfg_exec = 1 if v.inference == "expert" else p.execute

@@ -77,7 +77,7 @@ def run(
 
         def make_inner(task=task):
             return experiment_eval.VLAPolicy(
-                model, layout, stats, task, mode="hierarchical", state_in_prompt=p.proprio, preset=p, chunk=h,
+                model, layout, stats, task, mode="hierarchical", state_in_prompt=p.state_in_prompt_for(task.config.name), preset=p, chunk=h,
                 beta=beta,
             )  # fmt: skip
 

@@ -64,6 +64,10 @@ class Preset:
     # The robot state in π0.5's prompt (discretised), in training and at evaluation. Off, π0.5 sees only
     # images and text (README "main job": the state as a shortcut); π0's state vector is unaffected.
     proprio: bool = True
+    # With `proprio=False`: tasks whose prompts keep the state anyway, in training (their robot, HL and
+    # VI sources) and at evaluation. The drawer needs it: its handle sits in one place, so where the
+    # hand is, not the image, tells which phase of the opening comes next.
+    proprio_tasks: tuple[str, ...] = ()
     # With `proprio`: the probability that a training example's prompt leaves the state out
     # (`pi05.data.transforms.Tokenize.state_dropout`), so the model must also find the items in the
     # images; evaluation always gives the state.
@@ -127,7 +131,7 @@ class Preset:
         bad_tw = {t: w for t, w in self.task_weights.items() if not w > 0}
         if bad_tw:
             raise ValueError(f"Preset.task_weights: expected factors > 0, got {bad_tw}")
-        for field in ("openings", "wd_scenes", "task_weights", "task_opening_steps"):
+        for field in ("openings", "wd_scenes", "task_weights", "task_opening_steps", "proprio_tasks"):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
                 raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
@@ -162,9 +166,14 @@ class Preset:
         d["tasks"] = tuple(tuple(t) for t in d["tasks"])
         d["eval_tasks"] = tuple(d["eval_tasks"])
         d["subtask_where"] = tuple(d.get("subtask_where", ()))
+        d["proprio_tasks"] = tuple(d.get("proprio_tasks", ()))
         if "model" in d:
             d["model"] = ModelSize(**d["model"])
         return cls(**d)
+
+    def state_in_prompt_for(self, task: str) -> bool:
+        """Whether π0.5's prompts of this task carry the robot state (`proprio`, `proprio_tasks`)."""
+        return self.proprio or task in self.proprio_tasks
 
     def demos_for(self, task: str) -> int:
         return self.task_demos.get(task, self.demos)

@@ -99,6 +99,9 @@ class SceneTokenize(Tokenize):
     """`Tokenize` plus detection items (boxes -> location tokens) and expert-visible subtasks (HL)."""
 
     hl_flow: bool = False
+    # Tasks whose examples keep their state in the prompt although `state_in_prompt` is off
+    # (`Preset.proprio_tasks`); the task is read from the source name, "<kind>-<task>[-open]".
+    state_tasks: tuple[str, ...] = ()
     # Examples per source whose FAST targets did not fit `max_token_len` (they train the flow loss only):
     # counted, so the run's summary shows what was dropped (the TIAGo's long prompt leaves its chunks
     # the least room). Shared by the loader's worker threads, hence the lock.
@@ -110,6 +113,8 @@ class SceneTokenize(Tokenize):
             out = dict(ex)
             out.update(self.layout.detection(ex["names"], ex["boxes"]).asdict())
             return out
+        if self.state_tasks and not self.state_in_prompt and source_task(ex.get("source")) in self.state_tasks:
+            return dataclasses.replace(self, state_in_prompt=True, state_tasks=())(ex, rng)
         try:
             out = super().__call__(ex, rng)
         except DataError:
@@ -121,6 +126,12 @@ class SceneTokenize(Tokenize):
         if kind == Kind.HL and self.hl_flow:
             out["token_expert_mask"] = out["token_mask"].copy()
         return out
+
+
+def source_task(source: str | None) -> str | None:
+    """The task of a main-job source name ("ME-dishes_in_sink-open" -> "dishes_in_sink")."""
+    parts = (source or "").split("-")
+    return parts[1] if len(parts) > 1 else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +161,7 @@ def make_loader(preset, sources, cfg, layout, stats, fast, stage, *, seed: int, 
             fast=fast if stage.fast_targets else None,
             state_in_prompt=stage.state_in_prompt,
             state_dropout=preset.state_dropout if stage.state_in_prompt else 0.0,
+            state_tasks=stage.state_tasks,
             control_in_prompt=False,
             hl_flow=hl_flow,
             flow_only=flow_only if flow_only is not None else FlowOnlyCounter(),

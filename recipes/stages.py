@@ -38,6 +38,9 @@ class Stage:
     flow_weight: float = 0.0
     fast_targets: bool = True
     state_in_prompt: bool = True
+    # Tasks whose examples keep the state in the prompt although `state_in_prompt` is off (the main
+    # job's `Preset.proprio_tasks`; the task is read from the example's source name).
+    state_tasks: tuple[str, ...] = ()
     reinit: tuple[str, ...] = ()
     image_size: int | None = 28  # small images for CPU runs; None keeps the model's encoder size
     max_token_len: int | None = 64

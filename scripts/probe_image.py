@@ -109,7 +109,7 @@ def first_chunk(loaded, task_name: str, n: int, mode: str = "hierarchical") -> N
     if task.robot.holonomic_base:
         raise SystemExit("the first-chunk test is for the static arm's grasp-site targets")
     pol = experiment_eval.VLAPolicy(
-        model, layout, stats, task, mode=mode, state_in_prompt=p.proprio, preset=p,
+        model, layout, stats, task, mode=mode, state_in_prompt=p.state_in_prompt_for(task.config.name), preset=p,
         chunk=p.action_horizon,
     )  # fmt: skip
     # The demos' own scenes: `experiment_data` seeds each task's demos so.

@@ -93,3 +93,32 @@ def test_state_dropout_leaves_the_state_out_of_that_share_of_prompts():
     assert set(lengths) == {with_state, without} and 0.4 < dropped < 0.6
     with pytest.raises(ValueError, match="state_dropout"):
         dataclasses.replace(base, state_dropout=1.0)
+
+
+def test_state_tasks_keep_their_state_when_the_prompt_leaves_it_out():
+    from recipes import experiment
+    from recipes.experiment_train import source_task
+
+    off = dataclasses.replace(_tok(8, max_len=96), state_in_prompt=False, state_tasks=("items_in_drawer",))
+    lengths = {}
+    for source in ("CE-items_in_drawer", "HL-items_in_drawer", "ME-dishes_in_sink-open", "VI-items_in_drawer"):
+        ex = _example(kind=source.split("-")[0], source=source)
+        ex["state"] = np.linspace(-0.9, 0.9, 12).astype(np.float32)
+        if ex["kind"] == "HL":
+            ex["target"] = "open the drawer"
+        lengths[source] = int(off(ex, np.random.default_rng(0))["token_mask"].sum())
+    on = dataclasses.replace(off, state_in_prompt=True, state_tasks=())
+    ex = _example(kind="CE", source="CE-items_in_drawer")
+    ex["state"] = np.linspace(-0.9, 0.9, 12).astype(np.float32)
+    assert lengths["CE-items_in_drawer"] == int(on(ex, np.random.default_rng(0))["token_mask"].sum())
+    ex["source"] = "CE-dishes_in_sink"
+    assert int(off(ex, np.random.default_rng(0))["token_mask"].sum()) < lengths["CE-items_in_drawer"]
+    assert source_task("ME-dishes_in_sink-open") == "dishes_in_sink" and source_task(None) is None
+    # the preset: π0.5's stages keep the drawer's state, π0's never writes state into a prompt
+    p = dataclasses.replace(experiment.preset("tiny"), proprio=False, proprio_tasks=("items_in_drawer",))
+    post = experiment._stage_for(experiment.variant("pi05"), "posttrain", p)
+    assert post.state_in_prompt is False and post.state_tasks == ("items_in_drawer",)
+    assert experiment._stage_for(experiment.variant("pi0"), "pi0", p).state_tasks == ()
+    assert p.state_in_prompt_for("items_in_drawer") and not p.state_in_prompt_for("dishes_in_sink")
+    with pytest.raises(ValueError, match=r"Preset\.proprio_tasks"):
+        dataclasses.replace(p, proprio_tasks=("no_such_task",))
