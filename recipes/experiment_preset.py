@@ -244,6 +244,11 @@ PRESETS = {
         task_opening_steps={"laundry_in_basket": 64},
         opening_share=2.0,
         model=ModelSize(vision_width=64, vision_depth=2),
+        # The base camera alone (session 14): half the ray casting and half the image tokens, so the
+        # run fits 15 minutes; no state tokens in π0.5's prompts: with them the tiny model continues
+        # the motion its state shows and does not look for the named item (README "main job").
+        wrist_camera=False,
+        proprio=False,
         weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
         # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
         # weight (3 % -> ~9 % of post-training), the laundry's at 2x (with its openings: ~19 %).
