@@ -446,7 +446,8 @@ class Task:
         `lax.map` over groups of `CPU_OBSERVE_GROUP` scenes, whose ray-cast temporaries ([rays, geoms]
         per scene) stay in cache: about 2x faster than one `vmap` over 64 scenes on 2 cores, and
         bit-equal (tests/sim/test_tasks.py)."""
-        if jax.default_backend() != "cpu":
+        n = jax.tree.leaves(state)[0].shape[0]
+        if jax.default_backend() != "cpu" or n <= CPU_OBSERVE_GROUP:  # one group: a plain vmap
             return jax.vmap(self.observe)(state)
         return jax.lax.map(self.observe, state, batch_size=CPU_OBSERVE_GROUP)
 
