@@ -113,6 +113,9 @@ def test_state_tasks_keep_their_state_when_the_prompt_leaves_it_out():
     assert lengths["CE-items_in_drawer"] == int(on(ex, np.random.default_rng(0))["token_mask"].sum())
     ex["source"] = "CE-dishes_in_sink"
     assert int(off(ex, np.random.default_rng(0))["token_mask"].sum()) < lengths["CE-items_in_drawer"]
+    hl = _example(kind="HL", source="HL-dishes_in_sink")
+    hl["state"], hl["target"] = np.linspace(-0.9, 0.9, 12).astype(np.float32), "open the drawer"
+    assert int(off(hl, np.random.default_rng(0))["token_mask"].sum()) < lengths["HL-items_in_drawer"]
     assert source_task("ME-dishes_in_sink-open") == "dishes_in_sink" and source_task(None) is None
     # the preset: π0.5's stages keep the drawer's state, π0's never writes state into a prompt
     p = dataclasses.replace(experiment.preset("tiny"), proprio=False, proprio_tasks=("items_in_drawer",))
