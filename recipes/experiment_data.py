@@ -348,6 +348,12 @@ def load_web(path: Path) -> list[dict]:
 # -- sources and stage 2 ------------------------------------------------------------------------------
 
 
+def source_task(source: str | None) -> str | None:
+    """The task of a source name as `sources` writes it ("ME-dishes_in_sink-open" -> "dishes_in_sink")."""
+    parts = (source or "").split("-")
+    return parts[1] if len(parts) > 1 else None
+
+
 def sources(
     data_dir: Path,
     meta: dict,

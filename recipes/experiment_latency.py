@@ -77,8 +77,8 @@ def run(
 
         def make_inner(task=task):
             return experiment_eval.VLAPolicy(
-                model, layout, stats, task, mode="hierarchical", state_in_prompt=p.state_in_prompt_for(task.config.name), preset=p, chunk=h,
-                beta=beta,
+                model, layout, stats, task, mode="hierarchical", preset=p, chunk=h, beta=beta,
+                state_in_prompt=p.state_in_prompt_for(task.config.name),
             )  # fmt: skip
 
         common = dict(task=task, execute=s, n_episodes=n, seed=p.seed + 12345, split=p.eval_split,

@@ -65,8 +65,8 @@ class Preset:
     # images and text (README "main job": the state as a shortcut); π0's state vector is unaffected.
     proprio: bool = True
     # With `proprio=False`: tasks whose prompts keep the state anyway, in training (their robot, HL and
-    # VI sources) and at evaluation. The drawer needs it: its handle sits in one place, so where the
-    # hand is, not the image, tells which phase of the opening comes next.
+    # VI sources) and at evaluation; e.g. the drawer, whose handle sits in one place, so the hand's
+    # position tells the phase of the opening (session 14: it did not lift the tiny drawer's score).
     proprio_tasks: tuple[str, ...] = ()
     # With `proprio`: the probability that a training example's prompt leaves the state out
     # (`pi05.data.transforms.Tokenize.state_dropout`), so the model must also find the items in the

@@ -26,6 +26,7 @@ import numpy as np
 from pi05.data.episodes import DataError
 from pi05.data.sources import Kind
 from pi05.data.transforms import Tokenize
+from recipes.experiment_data import source_task
 
 CAMERAS = ("base_0_rgb", "left_wrist_0_rgb")
 
@@ -113,7 +114,11 @@ class SceneTokenize(Tokenize):
             out = dict(ex)
             out.update(self.layout.detection(ex["names"], ex["boxes"]).asdict())
             return out
-        if self.state_tasks and not self.state_in_prompt and source_task(ex.get("source")) in self.state_tasks:
+        if (
+            self.state_tasks
+            and not self.state_in_prompt
+            and source_task(ex.get("source")) in self.state_tasks
+        ):
             return dataclasses.replace(self, state_in_prompt=True, state_tasks=())(ex, rng)
         try:
             out = super().__call__(ex, rng)
@@ -126,12 +131,6 @@ class SceneTokenize(Tokenize):
         if kind == Kind.HL and self.hl_flow:
             out["token_expert_mask"] = out["token_mask"].copy()
         return out
-
-
-def source_task(source: str | None) -> str | None:
-    """The task of a main-job source name ("ME-dishes_in_sink-open" -> "dishes_in_sink")."""
-    parts = (source or "").split("-")
-    return parts[1] if len(parts) > 1 else None
 
 
 @dataclasses.dataclass(frozen=True)

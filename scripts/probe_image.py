@@ -109,8 +109,8 @@ def first_chunk(loaded, task_name: str, n: int, mode: str = "hierarchical") -> N
     if task.robot.holonomic_base:
         raise SystemExit("the first-chunk test is for the static arm's grasp-site targets")
     pol = experiment_eval.VLAPolicy(
-        model, layout, stats, task, mode=mode, state_in_prompt=p.state_in_prompt_for(task.config.name), preset=p,
-        chunk=p.action_horizon,
+        model, layout, stats, task, mode=mode, preset=p, chunk=p.action_horizon,
+        state_in_prompt=p.state_in_prompt_for(task.config.name),
     )  # fmt: skip
     # The demos' own scenes: `experiment_data` seeds each task's demos so.
     keys = jax.random.split(jax.random.key(p.seed * 1000 + household.names().index(task_name)), n)

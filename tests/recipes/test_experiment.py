@@ -247,7 +247,11 @@ def test_summary_and_beats():
 
 def test_preset_overrides_demos_and_weights():
     p = dataclasses.replace(
-        experiment.preset("tiny"), demos=5, task_demos={"dishes_in_sink": 9}, weights={"ME": 7.0}, proprio=True
+        experiment.preset("tiny"),
+        demos=5,
+        task_demos={"dishes_in_sink": 9},
+        weights={"ME": 7.0},
+        proprio=True,
     )
     assert p.demos_for("dishes_in_sink") == 9 and p.demos_for("laundry_in_basket") == 5
     assert p.scaled(data=0.5).demos_for("dishes_in_sink") == 4
@@ -306,7 +310,10 @@ def test_without_the_wrist_camera_the_scene_and_the_model_see_the_base_camera_on
 
     p = dataclasses.replace(experiment.preset("tiny"), wrist_camera=False, image_size=16)
     assert experiment_train.model_config(p).cameras == ("base_0_rgb",)
-    assert experiment_train.model_config(experiment.preset("small")).cameras == ("base_0_rgb", "left_wrist_0_rgb")
+    assert experiment_train.model_config(experiment.preset("small")).cameras == (
+        "base_0_rgb",
+        "left_wrist_0_rgb",
+    )
     for name in ("dishes_in_sink", "laundry_in_basket"):
         task = p.make_task(name)
         assert task.cameras == (task.robot.base_camera,) == ("base_0_rgb",)

@@ -97,11 +97,16 @@ def test_state_dropout_leaves_the_state_out_of_that_share_of_prompts():
 
 def test_state_tasks_keep_their_state_when_the_prompt_leaves_it_out():
     from recipes import experiment
-    from recipes.experiment_train import source_task
+    from recipes.experiment_data import source_task
 
     off = dataclasses.replace(_tok(8, max_len=96), state_in_prompt=False, state_tasks=("items_in_drawer",))
     lengths = {}
-    for source in ("CE-items_in_drawer", "HL-items_in_drawer", "ME-dishes_in_sink-open", "VI-items_in_drawer"):
+    for source in (
+        "CE-items_in_drawer",
+        "HL-items_in_drawer",
+        "ME-dishes_in_sink-open",
+        "VI-items_in_drawer",
+    ):
         ex = _example(kind=source.split("-")[0], source=source)
         ex["state"] = np.linspace(-0.9, 0.9, 12).astype(np.float32)
         if ex["kind"] == "HL":
