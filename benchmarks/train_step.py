@@ -75,12 +75,18 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="pi05")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lora", action="store_true")
-    p.add_argument("--remat", default="full", choices=["none", "full", "dots"])
+    p.add_argument("--remat", default="full", choices=["none", "full", "dots", "mlp"])
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--no-ema", action="store_true")
     p.add_argument("--mu-bf16", action="store_true")
     p.add_argument("--nu-bf16", action="store_true", help="Adam's second moment stored in bf16")
     p.add_argument("--bf16-grads", action="store_true")
+    p.add_argument(
+        "--microbatches",
+        type=int,
+        default=1,
+        help="gradient accumulation: the batch in this many parts in turn (TrainConfig.microbatches)",
+    )
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
     p.add_argument(
         "--ce-chunk", type=int, default=None, help="positions per CE logits chunk (pi05.vla.CE_CHUNK)"
@@ -134,6 +140,7 @@ def train_config(args) -> TrainConfig:
         lora=LORA_RULES if args.lora else (),
         train_only=(r"^(a|b)\.\d+$",) if args.lora else None,
         grads_in_compute_dtype=args.bf16_grads,
+        microbatches=args.microbatches,
     )
 
 
@@ -169,7 +176,7 @@ def main():
     ceil = common.ceilings() if gpu else common.ceilings(n=1024, copy_gb=0.25)
     print(
         f"device {common.device_name()}  {cfg.name}  batch {args.batch}  "
-        f"lora {args.lora}  remat {args.remat}",
+        f"lora {args.lora}  remat {args.remat}  microbatches {args.microbatches}",
         flush=True,
     )
     print(f"ceilings: {ceil['matmul_bf16_tflops']:.0f} TFLOP/s, {ceil['copy_tb_s']:.2f} TB/s", flush=True)
@@ -208,6 +215,7 @@ def main():
         "mu_bf16": args.mu_bf16,
         "nu_bf16": args.nu_bf16,
         "bf16_grads": args.bf16_grads,
+        "microbatches": args.microbatches,
         "ce_chunk": args.ce_chunk,
         "ceilings": ceil,
         "compile_s": compile_s,

@@ -44,7 +44,10 @@ from pi05.nn import (
 )
 from pi05.nn.attention import AttentionImpl
 
-Remat = Literal["none", "full", "dots"]
+# "full": save nothing per layer (replay it in the backward pass); "dots": save every matmul without
+# batch dims; "mlp": save the feed-forward's gate and up projections only (named in `GeGLU`): the
+# replay skips 2 of the layer's 3 widest GEMMs for 2 x mlp_dim values per token and layer.
+Remat = Literal["none", "full", "dots", "mlp"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -263,6 +266,7 @@ class MixtureBlock(eqx.Module):
 _POLICIES = {
     "full": jax.checkpoint_policies.nothing_saveable,
     "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+    "mlp": jax.checkpoint_policies.save_only_these_names("mlp_gate", "mlp_up"),
 }
 
 

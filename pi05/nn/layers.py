@@ -14,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 
@@ -83,8 +84,11 @@ class GeGLU(eqx.Module):
 
     def __call__(self, x: Float[Array, "*b d"]) -> Float[Array, "*b d"]:
         g = self.gating.astype(x.dtype)
-        gate = jax.nn.gelu(jnp.einsum("...d,df->...f", x, g[0]), approximate=True)
-        up = jnp.einsum("...d,df->...f", x, g[1])
+        # Named for the "mlp" remat policy (`pi05.gemma`): saving these two skips the replay of the
+        # feed-forward's two widest GEMMs in the backward pass.
+        pre = checkpoint_name(jnp.einsum("...d,df->...f", x, g[0]), "mlp_gate")
+        up = checkpoint_name(jnp.einsum("...d,df->...f", x, g[1]), "mlp_up")
+        gate = jax.nn.gelu(pre, approximate=True)
         return jnp.einsum("...f,fd->...d", gate * up, self.linear.astype(x.dtype))
 
 

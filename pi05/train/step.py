@@ -46,8 +46,16 @@ class TrainConfig:
     # Differentiate with respect to the compute-dtype copy: gradients come back in that dtype (half the
     # memory of float32 gradients); the update still applies to the float32 master weights.
     grads_in_compute_dtype: bool = False
+    # Gradient accumulation: the batch is split into this many equal microbatches, run one after
+    # another (`lax.scan`), their gradients summed, then one optimizer update. Activations live for one
+    # microbatch only, so a step can go without remat (which replays the forward pass) and still fit.
+    # The loss is the mean of the microbatches' losses (a masked mean, such as the flow term over the
+    # examples with actions, is taken per microbatch).
+    microbatches: int = 1
 
     def __post_init__(self):
+        if not (isinstance(self.microbatches, int) and self.microbatches >= 1):
+            raise ValueError(f"TrainConfig.microbatches: expected an integer >= 1, got {self.microbatches!r}")
         if self.compute_dtype not in (None, "float32", "bfloat16", "float16"):
             raise ValueError(
                 f"TrainConfig.compute_dtype: expected None, 'float32', 'bfloat16' or 'float16', "
@@ -141,7 +149,7 @@ class Trainer:
 
         low = dtype is not None and self.config.grads_in_compute_dtype
 
-        def f(diff):
+        def f(diff, batch, key):
             # LoRA weights merge where the model reads them (per layer, inside the scan), not up front.
             model = lora.lazy(eqx.combine(diff, nondiff, self.static))
             if dtype is not None:
@@ -149,9 +157,8 @@ class Trainer:
             loss, metrics = self.loss_fn(model, batch, key)
             return loss.astype(jnp.float32), metrics
 
-        (loss, aux), grads = jax.value_and_grad(f, has_aux=True)(
-            cast_floating(diff, jnp.dtype(dtype)) if low else diff
-        )
+        x = cast_floating(diff, jnp.dtype(dtype)) if low else diff
+        (loss, aux), grads = self._value_and_grad(f, x, batch, key)
         # optax's internals (bias correction, schedules) mix Python floats with int32 counters, which
         # the strict dtype-promotion mode of the tests rejects; the promotion there is benign.
         with jax.numpy_dtype_promotion("standard"):
@@ -177,6 +184,29 @@ class Trainer:
             **{k: jnp.mean(v) for k, v in aux.items()},
         }
         return new, metrics
+
+    def _value_and_grad(self, f, x: PyTree, batch: PyTree, key: jax.Array):
+        """``(loss, aux), grads`` of ``f(x, batch, key)``, over `TrainConfig.microbatches` in turn."""
+        k = self.config.microbatches
+        vg = jax.value_and_grad(f, has_aux=True)
+        if k == 1:
+            return vg(x, batch, key)
+        n = int(jax.tree.leaves(batch)[0].shape[0])
+        if n % k:
+            raise ValueError(
+                f"TrainConfig.microbatches: the batch of {n} does not split into {k} equal parts"
+            )
+        micro = jax.tree.map(lambda a: a.reshape(k, n // k, *a.shape[1:]), batch)
+
+        def body(acc, xs):
+            i, mb = xs
+            (loss, aux), g = vg(x, mb, jr.fold_in(key, i))
+            return jax.tree.map(jnp.add, acc, g), (loss, aux)
+
+        zeros = jax.tree.map(jnp.zeros_like, x)
+        grads, (losses, aux) = jax.lax.scan(body, zeros, (jnp.arange(k), micro))
+        grads = jax.tree.map(lambda g: g / k, grads)
+        return (jnp.mean(losses), jax.tree.map(lambda a: jnp.mean(a, axis=0), aux)), grads
 
     def step(self, state: TrainState, batch: PyTree) -> tuple[TrainState, dict[str, jax.Array]]:
         """One optimizer step on a numpy (process-local) or already-placed batch."""

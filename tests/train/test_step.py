@@ -117,3 +117,36 @@ def test_weight_decay_only_on_matrices():
     s1, _ = trainer.step(s0, Loader().batch(0))
     np.testing.assert_allclose(s1.params.w1, w0 * (1 - 0.1 * 0.5), rtol=1e-6)
     np.testing.assert_array_equal(s1.params.scale, sc0)
+
+
+def _noise_free_loss(model, batch, key):
+    err = jnp.mean((model(batch["x"]).astype(jnp.float32) - batch["y"]) ** 2, axis=-1)
+    return jnp.mean(err), {"mse": err}
+
+
+def test_microbatches_give_the_full_batch_step():
+    """Gradient accumulation over 4 microbatches = one step on the whole batch (a plain mean loss)."""
+    out = []
+    for k in (1, 4):
+        trainer = Trainer(Tiny(jr.key(0)), _noise_free_loss, TrainConfig(optim=OPT, microbatches=k))
+        state, loader, losses = trainer.init(), Loader(), []
+        for s in range(3):
+            state, m = trainer.step(state, loader.batch(s))
+            losses.append(float(m["loss"]))
+        out.append((trainer.model(state), losses))
+    (a, la), (b, lb) = out
+    np.testing.assert_allclose(la, lb, rtol=1e-5)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    # and the update is not a no-op: the weights moved
+    assert not np.allclose(np.asarray(a.w1), np.asarray(Tiny(jr.key(0)).w1))
+
+
+def test_microbatches_must_split_the_batch():
+    with pytest.raises(ValueError, match="microbatches"):
+        TrainConfig(optim=OPT, microbatches=0)
+    trainer = Trainer(Tiny(jr.key(0)), _noise_free_loss, TrainConfig(optim=OPT, microbatches=3))
+    batch = Loader().batch(0)
+    assert jax.tree.leaves(batch)[0].shape[0] % 3, "the test needs a batch that 3 does not divide"
+    with pytest.raises(ValueError, match="does not split into 3"):
+        trainer.step(trainer.init(), batch)
