@@ -65,8 +65,9 @@ class Preset:
     # images and text (README "main job": the state as a shortcut); π0's state vector is unaffected.
     proprio: bool = True
     # With `proprio=False`: tasks whose prompts keep the state anyway, in training (their robot, HL and
-    # VI sources) and at evaluation; e.g. the drawer, whose handle sits in one place, so the hand's
-    # position tells the phase of the opening (session 14: it did not lift the tiny drawer's score).
+    # VI sources) and at evaluation; e.g. the drawer, where the hand's position and the gripper tell the
+    # phase of the opening (session 14: with 12 drawer demos it did not lift the tiny drawer's score;
+    # session 15: with 64 it did, the tiny default).
     proprio_tasks: tuple[str, ...] = ()
     # With `proprio`: the probability that a training example's prompt leaves the state out
     # (`pi05.data.transforms.Tokenize.state_dropout`), so the model must also find the items in the
@@ -228,13 +229,13 @@ PRESETS = {
     "tiny": Preset(
         name="tiny",
         tasks=_ALL,
-        # Every task is evaluated; the drawer (CE) and the mobile TIAGo (MM) have 12 demos each (README
-        # "main job" for what each task scores). The drawer's episodes stop at 120 control steps (the
-        # expert needs at most 104), which keeps the run under 15 minutes.
+        # Every task is evaluated; the mobile TIAGo (MM) has 12 demos, the drawer (CE) 64 (session 15:
+        # its 64 demos cost ~20 s; README "main job" for what each task scores). The drawer's episodes
+        # stop at 120 control steps (the expert needs at most 104), which keeps the run under 15 minutes.
         eval_tasks=tuple(t for t, _ in _ALL),
         eval_horizon={"items_in_drawer": 120},
         demos=12,
-        task_demos={"dishes_in_sink": 64, "language_following": 64},
+        task_demos={"dishes_in_sink": 64, "language_following": 64, "items_in_drawer": 64},
         # A from-scratch ViT needs many scenes to localise items (64 demo scenes: it memorises them):
         # 512 more scenes per Panda task recorded through the approach and grasp only, and fixture
         # colours fixed (items, layout and light still vary), see README "main job".
@@ -249,6 +250,10 @@ PRESETS = {
         # the motion its state shows and does not look for the named item (README "main job").
         wrist_camera=False,
         proprio=False,
+        # ... except the drawer's: without them the tiny model cannot tell reaching for the handle from
+        # pulling it (same subtask, same place) and never opened it (session 15: with its 64 demos and
+        # its state 0.03 ± 0.03, without the state 0.00).
+        proprio_tasks=("items_in_drawer",),
         weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
         # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
         # weight (3 % -> ~9 % of post-training), the laundry's at 2x (with its openings: ~19 %).
