@@ -27,7 +27,13 @@ def _policy(p, model, layout, stats, task, chunk=None):
     from recipes import experiment_eval
 
     return experiment_eval.VLAPolicy(
-        model, layout, stats, task, mode="hierarchical", state_in_prompt=p.state_in_prompt_for(task.config.name), preset=p,
+        model,
+        layout,
+        stats,
+        task,
+        mode="hierarchical",
+        state_in_prompt=p.state_in_prompt_for(task.config.name),
+        preset=p,
         chunk=chunk,
     )
 
