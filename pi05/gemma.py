@@ -46,7 +46,8 @@ from pi05.nn.attention import AttentionImpl
 
 # "full": save nothing per layer (replay it in the backward pass); "dots": save every matmul without
 # batch dims; "mlp": save the feed-forward's gate and up projections only (named in `GeGLU`): the
-# replay skips 2 of the layer's 3 widest GEMMs for 2 x mlp_dim values per token and layer.
+# replay skips 2 of the layer's 3 widest GEMMs for 2 x mlp_dim values per token and layer (SigLIP's
+# MLP has no named values, so there "mlp" saves nothing, like "full").
 Remat = Literal["none", "full", "dots", "mlp"]
 
 

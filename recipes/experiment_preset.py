@@ -230,7 +230,7 @@ PRESETS = {
         name="tiny",
         tasks=_ALL,
         # Every task is evaluated; the mobile TIAGo (MM) has 12 demos, the drawer (CE) 64 (session 15:
-        # its 64 demos cost ~20 s; README "main job" for what each task scores). The drawer's episodes
+        # 13-22 s more demo time than 12; README "main job" for what each task scores). The drawer's episodes
         # stop at 120 control steps (the expert needs at most 104), which keeps the run under 15 minutes.
         eval_tasks=tuple(t for t, _ in _ALL),
         eval_horizon={"items_in_drawer": 120},

@@ -50,7 +50,8 @@ class TrainConfig:
     # another (`lax.scan`), their gradients summed, then one optimizer update. Activations live for one
     # microbatch only, so a step can go without remat (which replays the forward pass) and still fit.
     # The loss is the mean of the microbatches' losses (a masked mean, such as the flow term over the
-    # examples with actions, is taken per microbatch).
+    # examples with actions, is taken per microbatch); gradients are summed in their own dtype (bf16
+    # with `grads_in_compute_dtype`).
     microbatches: int = 1
 
     def __post_init__(self):
