@@ -26,6 +26,9 @@ def short_run(tmp_path_factory):
         task_demos={},
         openings={"dishes_in_sink": 2, "laundry_in_basket": 1},
         task_weights={"laundry_in_basket": 2.0},
+        # The tiny preset keeps the drawer's state; here dishes keeps it and the laundry does not, so
+        # the short job runs both kinds of prompt.
+        proprio_tasks=("dishes_in_sink",),
         opening_steps=3,
         task_opening_steps={"laundry_in_basket": 4},
         eval_episodes=2,
