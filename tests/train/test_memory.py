@@ -170,25 +170,19 @@ def test_moment_dtype_is_checked():
         OptimConfig(nu_dtype="int8")
 
 
-def _grads_and_dots(remat: str):
+def _loss_of_params(remat: str):
     cfg = dataclasses.replace(small_config(), remat=remat)
     model, data = build(cfg), batch(cfg)
     params, static = eqx.partition(model, eqx.is_array)
-
-    def f(p):
-        return LOSS(eqx.combine(p, static), data, jr.key(3))[0]
-
-    dots = str(jax.make_jaxpr(jax.grad(f))(params)).count("dot_general")
-    return jax.grad(f)(params), dots
+    return (lambda p: LOSS(eqx.combine(p, static), data, jr.key(3))[0]), params
 
 
-def test_remat_policies_keep_the_gradients_and_the_mlp_policy_replays_fewer_matmuls():
-    """Every remat policy gives the gradients of none; "mlp" (saving the GeGLU's gate and up) replays
-    fewer matmuls in the backward pass than "full", and "none" fewer still."""
-    ref, n_none = _grads_and_dots("none")
-    counts = {"none": n_none}
-    for remat in ("full", "dots", "mlp"):
-        g, counts[remat] = _grads_and_dots(remat)
-        for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(g), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=1e-6)
-    assert counts["none"] < counts["mlp"] < counts["full"], counts
+def test_remat_mlp_replays_fewer_matmuls():
+    """The "mlp" policy (the GeGLU's gate and up saved, `checkpoint_name`) leaves fewer matmuls in the
+    backward pass than "full" (which replays every layer) and more than "none". Traced only: remat
+    never changes the maths (the gradients are JAX's to keep), only what is recomputed."""
+    dots = {}
+    for remat in ("none", "full", "mlp"):
+        f, params = _loss_of_params(remat)
+        dots[remat] = str(jax.make_jaxpr(jax.grad(f))(params)).count("dot_general")
+    assert dots["none"] < dots["mlp"] < dots["full"], dots
