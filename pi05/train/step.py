@@ -46,7 +46,8 @@ class TrainConfig:
     # Differentiate with respect to the compute-dtype copy: gradients come back in that dtype (half the
     # memory of float32 gradients); the update still applies to the float32 master weights.
     grads_in_compute_dtype: bool = False
-    # Gradient accumulation: the batch is split into this many equal microbatches, run one after
+    # Gradient accumulation: the batch is split into this many equal strided microbatches (every k-th
+    # row, `strided_microbatches`: a local split under data parallelism), run one after
     # another (`lax.scan`), their gradients summed, then one optimizer update. Activations live for one
     # microbatch only, so a step can go without remat (which replays the forward pass) and still fit.
     # The loss is the mean of the microbatches' losses (a masked mean, such as the flow term over the
@@ -79,6 +80,17 @@ def cast_floating(tree: PyTree, dtype: Any) -> PyTree:
 def _standard_promotion(f, *args):
     with jax.numpy_dtype_promotion("standard"):
         return f(*args)
+
+
+def strided_microbatches(batch: PyTree, k: int) -> PyTree:
+    """``[n, ...]`` leaves as ``[k, n / k, ...]``, microbatch ``i`` holding rows ``i, i + k, i + 2k, ...``.
+
+    Strided, not contiguous: under data parallelism each device holds a contiguous block of the batch's
+    rows, and every strided microbatch takes ``n / (k · devices)`` rows from each block, so the split is
+    a local reshape on every device (a contiguous split would put microbatch 0 on the first devices
+    only and move rows between them). The rows' order inside a step does not change the step.
+    """
+    return jax.tree.map(lambda a: jnp.swapaxes(a.reshape(a.shape[0] // k, k, *a.shape[1:]), 0, 1), batch)
 
 
 class Trainer:
@@ -197,7 +209,7 @@ class Trainer:
             raise ValueError(
                 f"TrainConfig.microbatches: the batch of {n} does not split into {k} equal parts"
             )
-        micro = jax.tree.map(lambda a: a.reshape(k, n // k, *a.shape[1:]), batch)
+        micro = strided_microbatches(batch, k)
 
         def body(acc, xs):
             i, mb = xs

@@ -142,6 +142,18 @@ def test_microbatches_give_the_full_batch_step():
     assert not np.allclose(np.asarray(a.w1), np.asarray(Tiny(jr.key(0)).w1))
 
 
+def test_microbatches_are_strided():
+    """Microbatch i holds rows i, i + k, ...: each data-parallel device's block feeds every microbatch."""
+    from pi05.train.step import strided_microbatches
+
+    batch = {"a": np.arange(12).reshape(12, 1), "b": np.arange(24).reshape(12, 2)}
+    micro = strided_microbatches(batch, 3)
+    assert micro["a"].shape == (3, 4, 1) and micro["b"].shape == (3, 4, 2)
+    for i in range(3):
+        np.testing.assert_array_equal(micro["a"][i, :, 0], np.arange(i, 12, 3))
+        np.testing.assert_array_equal(micro["b"][i], batch["b"][i::3])
+
+
 def test_microbatches_must_split_the_batch():
     with pytest.raises(ValueError, match="microbatches"):
         TrainConfig(optim=OPT, microbatches=0)
