@@ -9,14 +9,14 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json), all full FT at batch 32 with cuDNN attention and bf16
-# optimizer state and gradients (session 14's setting), varying how the backward pass gets its activations:
-#   1. train_step_full_gpu_s15_full: remat "full" (replay every layer), the baseline of this call  (~80 s)
-#   2. train_step_full_gpu_s15_mlp_mb2: remat "mlp" (the GeGLU's gate and up saved) over 2
-#      microbatches of 16 (`TrainConfig.microbatches`), and a profile of 2 more steps             (~120 s)
-#   3. train_step_full_gpu_s15_none_mb4: no remat, 4 microbatches of 8                            (~100 s)
-#   4. train_step_full_gpu_s15_dots_mb2: remat "dots", 2 microbatches                            (~100 s)
-#   5. inference_gpu_s15_graph1: sample_actions b1 with --xla_gpu_graph_min_graph_size=1        (~200 s cold)
+# Steps (results in benchmarks/results/<name>.json); the train steps are full FT at batch 32, remat "full",
+# cuDNN attention, bf16 optimizer state and gradients (the fastest setting that fits 80 GB: session 16
+# timed "mlp", "dots" and "none" with microbatches, none faster):
+#   1. train_step_full_gpu_s16_ce: the logits' backward in bf16 (`pi05.nn.layers.tied_logits`), with a
+#      profile of 2 more steps                                                                  (~110 s)
+#   2. train_step_full_gpu_s16_ceauto: the same with autodiff's float32 backward, the baseline    (~90 s)
+#   3. inference_gpu_s16_b8: sample_actions at batch 8, unrolled                               (~200 s cold)
+#   4. inference_gpu_s16: sample_actions and hierarchical infer at batch 1                     (~250 s cold)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -41,10 +41,8 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 T="python benchmarks/train_step.py --steps 5 --no-ema --attn cudnn --mu-bf16 --nu-bf16 --bf16-grads"
-step train_step_full_gpu_s15_full 80 $T --tag _s15_full
-step train_step_full_gpu_s15_mlp_mb2 110 $T --remat mlp --microbatches 2 --profile 2 --tag _s15_mlp_mb2
-step train_step_full_gpu_s15_none_mb4 90 $T --remat none --microbatches 4 --tag _s15_none_mb4
-step train_step_full_gpu_s15_dots_mb2 90 $T --remat dots --microbatches 2 --tag _s15_dots_mb2
-XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_graph_min_graph_size=1" \
-  step inference_gpu_s15_graph1 180 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s15_graph1
+step train_step_full_gpu_s16_ce 110 $T --profile 2 --tag _s16_ce
+step train_step_full_gpu_s16_ceauto 90 $T --ce-autodiff-grad --tag _s16_ceauto
+step inference_gpu_s16_b8 180 python benchmarks/inference.py --unroll --batches 8 --skip-infer --tag _s16_b8
+step inference_gpu_s16 200 python benchmarks/inference.py --unroll --batches 1 --tag _s16
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

@@ -92,6 +92,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
         "--ce-chunk", type=int, default=None, help="positions per CE logits chunk (pi05.vla.CE_CHUNK)"
     )
     p.add_argument(
+        "--ce-autodiff-grad",
+        action="store_true",
+        help="the logits' backward by plain autodiff (float32 matmuls; before pi05.nn.layers.tied_logits)",
+    )
+    p.add_argument(
         "--profile",
         type=int,
         default=0,
@@ -112,6 +117,12 @@ def model_config(args):
         import pi05.vla
 
         pi05.vla.CE_CHUNK = args.ce_chunk
+    if args.ce_autodiff_grad:  # the baseline of session 16's change: autodiff's float32 cotangent matmuls
+        from pi05.nn import layers
+
+        layers.Embedder.logits = lambda self, x: jnp.einsum(
+            "...d,vd->...v", x, self.table.astype(x.dtype), preferred_element_type=jnp.float32
+        )
     cfg = dataclasses.replace(
         zoo.config(args.config), remat=args.remat, dtype="bfloat16", attn_impl=args.attn
     )
@@ -217,6 +228,7 @@ def main():
         "bf16_grads": args.bf16_grads,
         "microbatches": args.microbatches,
         "ce_chunk": args.ce_chunk,
+        "ce_autodiff_grad": args.ce_autodiff_grad,
         "ceilings": ceil,
         "compile_s": compile_s,
         "step_s_median": step_s,

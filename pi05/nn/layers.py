@@ -140,4 +140,31 @@ class Embedder(eqx.Module):
         return x * jnp.asarray(math.sqrt(self.table.shape[1]), dtype)
 
     def logits(self, x: Float[Array, "*b d"]) -> Float[Array, "*b v"]:
-        return jnp.einsum("...d,vd->...v", x, self.table.astype(x.dtype), preferred_element_type=jnp.float32)
+        return tied_logits(x, self.table)
+
+
+@jax.custom_vjp
+def tied_logits(x: Float[Array, "*b d"], table: Float[Array, "v d"]) -> Float[Array, "*b v"]:
+    """``x @ table.T`` in x's dtype, accumulated and returned in float32 (the softmax wants float32).
+
+    The backward pass rounds the float32 logits' cotangent to x's dtype before its two matmuls, as the
+    backward of any other bf16 layer runs: left to autodiff, a float32 cotangent promotes both
+    gradient matmuls of the 257k-row table to float32 (TF32 kernels on a GPU, ~6 % of π0.5's bf16
+    train step at batch 32). In float32 this is exactly autodiff's gradient.
+    """
+    return jnp.einsum("...d,vd->...v", x, table.astype(x.dtype), preferred_element_type=jnp.float32)
+
+
+def _tied_logits_fwd(x, table):
+    return tied_logits(x, table), (x, table)
+
+
+def _tied_logits_bwd(res, g):
+    x, table = res
+    g = g.astype(x.dtype)
+    dx = jnp.einsum("...v,vd->...d", g, table.astype(x.dtype), preferred_element_type=jnp.float32)
+    dt = jnp.einsum("...v,...d->vd", g, x, preferred_element_type=jnp.float32)
+    return dx.astype(x.dtype), dt.astype(table.dtype)
+
+
+tied_logits.defvjp(_tied_logits_fwd, _tied_logits_bwd)
