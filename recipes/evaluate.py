@@ -55,7 +55,7 @@ class EvalConfig:
 def expert_policy(task: Task) -> Callable:
     """The scripted expert as a policy (reads obs["sim"]), chunk length 1."""
     fn = jax.jit(lambda state: jax.vmap(experts.expert(task))(state)[0][:, None, :])
-    return lambda obs, key: fn(obs["sim"])
+    return blind(lambda obs, key: fn(obs["sim"]))
 
 
 RANDOM_BASE = 0.5  # the random policy's base velocity bound (m/s, m/s, rad/s) on mobile robots
@@ -74,7 +74,7 @@ def random_policy(task: Task, horizon: int = 1) -> Callable:
         b = obs["state"].shape[0]
         return jax.random.uniform(key, (b, horizon, lo.shape[0]), minval=lo, maxval=hi)
 
-    return policy
+    return blind(policy)
 
 
 def _check_chunk(chunk, batch: int, execute: int, action_dim: int):
@@ -84,16 +84,29 @@ def _check_chunk(chunk, batch: int, execute: int, action_dim: int):
         )
 
 
-def _obs(task, state, prompts):
-    obs = task.observe_batch(state)
-    return {**obs, "prompt": prompts, "sim": state}
+def blind(policy: Callable) -> Callable:
+    """Marks a policy that reads no camera: the evaluator then renders no images for it and its
+    observations hold the robot state, the prompt and the simulator state only (rendering is most of
+    a random rollout's time on the CPU)."""
+    policy.blind = True
+    return policy
 
 
-@functools.lru_cache(maxsize=16)
-def _host_fns(task: Task) -> tuple[Callable, Callable]:
+def _observe_fn(task: Task, images: bool) -> Callable:
+    if images:
+        return task.observe_batch
+    return lambda state: {"state": jax.vmap(task.proprio)(state)}
+
+
+def _obs(task, state, prompts, images: bool = True):
+    return {**_observe_fn(task, images)(state), "prompt": prompts, "sim": state}
+
+
+@functools.lru_cache(maxsize=32)
+def _host_fns(task: Task, images: bool = True) -> tuple[Callable, Callable]:
     """The host backend's jitted batch observation and rubric, compiled once per task object (the
     evaluator runs the same task for every variant and latency mode)."""
-    return jax.jit(task.observe_batch), jax.jit(jax.vmap(task.rubric))
+    return jax.jit(_observe_fn(task, images)), jax.jit(jax.vmap(task.rubric))
 
 
 def run(
@@ -116,6 +129,7 @@ def run(
     ]
     tokens = tokenize(prompts) if tokenize else prompts
     b, k, a = config.n_episodes, config.execute, task.action_dim
+    images = not getattr(policy, "blind", False)
     if config.backend == "mjx":
         if not tokenize:
             tokens = None  # strings cannot enter the jitted loop
@@ -124,7 +138,7 @@ def run(
             state = jax.vmap(task.reset)(keys)
 
             def chunk_step(state, key):
-                chunk = policy(_obs(task, state, tokens), key)
+                chunk = policy(_obs(task, state, tokens, images), key)
                 _check_chunk(chunk, b, k, a)
 
                 def act(state, action):
@@ -141,7 +155,7 @@ def run(
     else:
         sim = host.HostSim(task)
         state = sim.reset(keys)
-        obs_fn, rubric_fn = _host_fns(task)
+        obs_fn, rubric_fn = _host_fns(task, images)
         qpos = []
         for c in range(n_chunks):
             obs = {**obs_fn(state), "prompt": tokens, "sim": state}

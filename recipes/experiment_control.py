@@ -171,11 +171,13 @@ def random_policy(task: Task, horizon: int = 1):
         b = obs["state"].shape[0]
         return jax.random.uniform(key, (b, horizon, a), minval=lo, maxval=hi)
 
-    return policy
+    return evaluate.blind(policy)
 
 
 def expert_policy(task: Task):
     """The scripted expert (privileged state) as a policy in the task's control mode, chunk length 1."""
     ex = experts.expert(task, cartesian=control_of(task) == "ee")
+    from recipes import evaluate
+
     fn = jax.jit(lambda state: jax.vmap(ex)(state)[0][:, None, :])
-    return lambda obs, key: fn(obs["sim"])
+    return evaluate.blind(lambda obs, key: fn(obs["sim"]))

@@ -76,3 +76,25 @@ def test_mjx_loop_matches_contract():
     r = res["rubric"]
     assert np.all((r["points"] >= 0) & (r["points"] <= r["max_points"]))
     assert np.all(np.isfinite(res["video_qpos"]))
+
+
+def test_blind_policies_get_no_images_and_the_same_rollout():
+    """A policy marked `evaluate.blind` is shown the state without rendering; its rollout is unchanged."""
+    t = lang()
+    seen = []
+
+    def make(mark: bool):
+        def policy(obs, key):
+            seen.append(sorted(k for k in obs if k != "prompt"))
+            b = obs["state"].shape[0]
+            return jax.random.uniform(key, (b, 1, t.action_dim), minval=-0.2, maxval=0.2) + obs["state"][
+                :, None, : t.action_dim
+            ]
+
+        return evaluate.blind(policy) if mark else policy
+
+    cfg = evaluate.EvalConfig(task="language_following", n_episodes=2, horizon=3, image_size=8)
+    a, b = (evaluate.run(cfg, make(m), task=t) for m in (False, True))
+    assert seen[0] == ["images", "sim", "state"] and seen[-1] == ["sim", "state"]
+    np.testing.assert_array_equal(a["video_qpos"], b["video_qpos"])
+    assert getattr(evaluate.random_policy(t), "blind", False) and getattr(evaluate.expert_policy(t), "blind", False)
