@@ -86,8 +86,7 @@ def _check_chunk(chunk, batch: int, execute: int, action_dim: int):
 
 def blind(policy: Callable) -> Callable:
     """Marks a policy that reads no camera: the evaluator then renders no images for it and its
-    observations hold the robot state, the prompt and the simulator state only (rendering is most of
-    a random rollout's time on the CPU)."""
+    observations hold the robot state, the prompt and the simulator state only."""
     policy.blind = True
     return policy
 
