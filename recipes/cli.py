@@ -1,6 +1,6 @@
 """The `pi05` console script.
 
-pi05 run [--preset tiny|small|base] [--out runs/NAME] [--compare NAME ...]   # the main job
+pi05 run [--preset tiny|small|base] [--out runs/NAME] [--compare NAME ...] [--set FIELD=VALUE]
 pi05 latency --run DIR [--delay D --execute S]   # sync vs naive vs RTC under an injected delay
 pi05 tour [--out DIR]        # a one-minute model tour on the CPU
 pi05 zoo [NAME ...]          # parameter counts of the named VLAs
@@ -158,6 +158,13 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--preset", default="tiny", choices=["tiny", "small", "base"])
     r.add_argument("--out", default=None, help="run directory (default runs/<preset>)")
     r.add_argument("--compare", nargs="*", default=[], metavar="NAME", help="extra variants to compare")
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a preset field (JSON value), e.g. --set model.patch_size=4 --set posttrain_steps=2700",
+    )
     r.add_argument("--steps-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--data-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--no-video", action="store_true")
@@ -178,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.cmd == "run":
         from recipes import experiment
 
-        p = experiment.preset(a.preset).scaled(a.steps_scale, a.data_scale)
+        p = experiment.preset(a.preset).scaled(a.steps_scale, a.data_scale).overridden(a.set)
         res = experiment.run(p, a.out, tuple(a.compare), video=not a.no_video)
         print(Path(res["report"]).read_text())
     elif a.cmd == "latency":

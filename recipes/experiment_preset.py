@@ -6,6 +6,9 @@ re-exports them; `Preset.from_dict` reads a run directory's ``preset.json`` back
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Sequence
+from typing import Any
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -216,6 +219,44 @@ class Preset:
             wd_scenes={t: s(n, data, 2) for t, n in self.wd_scenes.items()},
             eval_episodes=s(self.eval_episodes, data, 2),
         )
+
+    def overridden(self, assignments: Sequence[str]) -> Preset:
+        """The preset with ``field=value`` assignments applied (`pi05 run --set`): ``posttrain_steps=2700``,
+        ``model.patch_size=4``, ``task_weights={"items_in_drawer": 6}``. Values are JSON (a bare word is a
+        string); a list becomes a tuple where the field holds one. The preset's own checks then run."""
+        top: dict[str, Any] = {}
+        model: dict[str, Any] = {}
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        model_fields = {f.name for f in dataclasses.fields(self.model)}
+        for a in assignments:
+            key, sep, text = a.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ValueError(f"preset override: expected field=value, got {a!r}")
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError:
+                value = text
+            if key.startswith("model."):
+                name = key.removeprefix("model.")
+                if name not in model_fields:
+                    raise ValueError(
+                        f"preset override {a!r}: ModelSize has no field {name!r} "
+                        f"(fields: {sorted(model_fields)})"
+                    )
+                model[name] = value
+                continue
+            if key not in fields or key == "model":
+                raise ValueError(
+                    f"preset override {a!r}: Preset has no field {key!r} (use model.<name> for the model; "
+                    f"fields: {sorted(set(fields) - {'model'})})"
+                )
+            if isinstance(value, list) and isinstance(getattr(self, key), tuple):
+                value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+            top[key] = value
+        if model:
+            top["model"] = dataclasses.replace(self.model, **model)
+        return dataclasses.replace(self, **top)
 
 
 _ALL = (

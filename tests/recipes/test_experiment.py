@@ -292,6 +292,28 @@ def test_bad_names_and_presets_raise():
         experiment._stage_for(experiment.Variant(name="x", drop=("MM", "ME", "CE", "HL", "WD")), "pretrain")
 
 
+def test_preset_overrides_by_name():
+    p = experiment.preset("tiny").overridden(
+        [
+            "model.patch_size=4",
+            "posttrain_steps=2700",
+            'task_weights={"items_in_drawer": 6}',
+            "proprio_tasks=[]",
+        ]
+    )
+    assert p.model.patch_size == 4 and p.model.width == experiment.preset("tiny").model.width
+    assert p.posttrain_steps == 2700 and p.task_weights == {"items_in_drawer": 6}
+    assert p.proprio_tasks == () and p.name == "tiny"
+    for bad, match in [
+        ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
+        ("model.patch=4", "ModelSize has no field 'patch'"),
+        ("posttrain_steps", "expected field=value"),
+        ("model.patch_size=5", "patch_size"),  # the preset's own check: 32 px in 5 px patches
+    ]:
+        with pytest.raises(ValueError, match=match):
+            experiment.preset("tiny").overridden([bad])
+
+
 def test_presets_build_their_models():
     from recipes import experiment_train, zoo
 

@@ -87,9 +87,10 @@ def test_blind_policies_get_no_images_and_the_same_rollout():
         def policy(obs, key):
             seen.append(sorted(k for k in obs if k != "prompt"))
             b = obs["state"].shape[0]
-            return jax.random.uniform(key, (b, 1, t.action_dim), minval=-0.2, maxval=0.2) + obs["state"][
-                :, None, : t.action_dim
-            ]
+            return (
+                jax.random.uniform(key, (b, 1, t.action_dim), minval=-0.2, maxval=0.2)
+                + obs["state"][:, None, : t.action_dim]
+            )
 
         return evaluate.blind(policy) if mark else policy
 
@@ -97,4 +98,5 @@ def test_blind_policies_get_no_images_and_the_same_rollout():
     a, b = (evaluate.run(cfg, make(m), task=t) for m in (False, True))
     assert seen[0] == ["images", "sim", "state"] and seen[-1] == ["sim", "state"]
     np.testing.assert_array_equal(a["video_qpos"], b["video_qpos"])
-    assert getattr(evaluate.random_policy(t), "blind", False) and getattr(evaluate.expert_policy(t), "blind", False)
+    assert getattr(evaluate.random_policy(t), "blind", False)
+    assert getattr(evaluate.expert_policy(t), "blind", False)
