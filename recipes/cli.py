@@ -185,6 +185,8 @@ def main(argv: list[str] | None = None) -> None:
     if a.cmd == "run":
         from recipes import experiment
 
+        if a.set and a.out is None:  # stages resume from what the directory holds: keep runs apart
+            ap.error("--set needs --out: a run directory of its own (stages resume from what one holds)")
         p = experiment.preset(a.preset).scaled(a.steps_scale, a.data_scale).overridden(a.set)
         res = experiment.run(p, a.out, tuple(a.compare), video=not a.no_video)
         print(Path(res["report"]).read_text())

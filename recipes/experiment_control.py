@@ -176,8 +176,8 @@ def random_policy(task: Task, horizon: int = 1):
 
 def expert_policy(task: Task):
     """The scripted expert (privileged state) as a policy in the task's control mode, chunk length 1."""
-    ex = experts.expert(task, cartesian=control_of(task) == "ee")
     from recipes import evaluate
 
+    ex = experts.expert(task, cartesian=control_of(task) == "ee")
     fn = jax.jit(lambda state: jax.vmap(ex)(state)[0][:, None, :])
     return evaluate.blind(lambda obs, key: fn(obs["sim"]))

@@ -149,8 +149,9 @@ def tied_logits(x: Float[Array, "*b d"], table: Float[Array, "v d"]) -> Float[Ar
 
     The backward pass rounds the float32 logits' cotangent to x's dtype before its two matmuls, as the
     backward of any other bf16 layer runs: left to autodiff, a float32 cotangent promotes both
-    gradient matmuls of the 257k-row table to float32 (TF32 kernels on a GPU, ~6 % of π0.5's bf16
-    train step at batch 32). In float32 this is exactly autodiff's gradient.
+    gradient matmuls of the 257k-row table to float32 (TF32 kernels on a GPU: 77 of the 1 202 ms of
+    π0.5's bf16 train step at batch 32 on an H200; in bf16 the step is 3.8 % faster on an H100). In
+    float32 this is exactly autodiff's gradient.
     """
     return jnp.einsum("...d,vd->...v", x, table.astype(x.dtype), preferred_element_type=jnp.float32)
 

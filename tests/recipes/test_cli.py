@@ -44,3 +44,9 @@ def test_tour(tmp_path, capsys):
 def test_unknown_command_exits():
     with pytest.raises(SystemExit):
         cli.main(["fly"])
+
+
+def test_run_set_needs_its_own_directory(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["run", "--set", "posttrain_steps=10"])
+    assert "--set needs --out" in capsys.readouterr().err
