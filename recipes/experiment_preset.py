@@ -226,7 +226,7 @@ class Preset:
         string); a list becomes a tuple where the field holds one. The preset's own checks then run."""
         top: dict[str, Any] = {}
         model: dict[str, Any] = {}
-        fields = {f.name: f for f in dataclasses.fields(self)}
+        fields = {f.name for f in dataclasses.fields(self)}
         model_fields = {f.name for f in dataclasses.fields(self.model)}
         for a in assignments:
             key, sep, text = a.partition("=")
@@ -249,7 +249,7 @@ class Preset:
             if key not in fields or key == "model":
                 raise ValueError(
                     f"preset override {a!r}: Preset has no field {key!r} (use model.<name> for the model; "
-                    f"fields: {sorted(set(fields) - {'model'})})"
+                    f"fields: {sorted(fields - {'model'})})"
                 )
             if isinstance(value, list) and isinstance(getattr(self, key), tuple):
                 value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
