@@ -12,11 +12,11 @@
 # Steps (results in benchmarks/results/<name>.json); the train steps are full FT at batch 32, remat "full",
 # cuDNN attention, bf16 optimizer state and gradients (the fastest setting that fits 80 GB: session 16
 # timed "mlp", "dots" and "none" with microbatches, none faster):
-#   1. train_step_full_gpu_s16_ce: the logits' backward in bf16 (`pi05.nn.layers.tied_logits`), with a
+#   1. train_step_full_gpu_s17_ce: logits only at target positions (`pi05.vla.CE_COMPACT`), with a
 #      profile of 2 more steps                                                                  (~110 s)
-#   2. train_step_full_gpu_s16_ceauto: the same with autodiff's float32 backward, the baseline    (~90 s)
-#   3. inference_gpu_s16_b8: sample_actions at batch 8, unrolled                               (~200 s cold)
-#   4. inference_gpu_s16: sample_actions and hierarchical infer at batch 1                     (~250 s cold)
+#   2. train_step_full_gpu_s17_dense: logits at every text position in chunks of 32 per example,
+#      session 16's code, the baseline                                                            (~90 s)
+#   3. inference_gpu_s17: sample_actions and hierarchical infer at batch 1                     (~250 s cold)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -41,8 +41,7 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 T="python benchmarks/train_step.py --steps 5 --no-ema --attn cudnn --mu-bf16 --nu-bf16 --bf16-grads"
-step train_step_full_gpu_s16_ce 110 $T --profile 2 --tag _s16_ce
-step train_step_full_gpu_s16_ceauto 90 $T --ce-autodiff-grad --tag _s16_ceauto
-step inference_gpu_s16_b8 180 python benchmarks/inference.py --unroll --batches 8 --skip-infer --tag _s16_b8
-step inference_gpu_s16 200 python benchmarks/inference.py --unroll --batches 1 --tag _s16
+step train_step_full_gpu_s17_ce 110 $T --profile 2 --tag _s17_ce
+step train_step_full_gpu_s17_dense 90 $T --ce-every-position --ce-chunk 32 --tag _s17_dense
+step inference_gpu_s17 200 python benchmarks/inference.py --unroll --batches 1 --tag _s17
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

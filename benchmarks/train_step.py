@@ -89,7 +89,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
     p.add_argument(
-        "--ce-chunk", type=int, default=None, help="positions per CE logits chunk (pi05.vla.CE_CHUNK)"
+        "--ce-chunk", type=int, default=None, help="rows per example per CE logits chunk (pi05.vla.CE_CHUNK)"
+    )
+    p.add_argument(
+        "--ce-every-position",
+        action="store_true",
+        help="logits at every text position, not only at targets (pi05.vla.CE_COMPACT off; before session 17)",
     )
     p.add_argument(
         "--ce-autodiff-grad",
@@ -113,10 +118,14 @@ LORA_RULES = (
 
 
 def model_config(args):
-    if args.ce_chunk:  # fewer positions per chunk: smaller [B, chunk, V] float32 logits in the loss
+    if args.ce_chunk:  # rows per example per chunk: smaller [B * chunk, V] float32 logits in the loss
         import pi05.vla
 
         pi05.vla.CE_CHUNK = args.ce_chunk
+    if args.ce_every_position:  # the baseline of session 17's change
+        import pi05.vla
+
+        pi05.vla.CE_COMPACT = False
     if args.ce_autodiff_grad:  # the baseline of session 16's change: autodiff's float32 cotangent matmuls
         from pi05.nn import layers
 
@@ -229,6 +238,7 @@ def main():
         "microbatches": args.microbatches,
         "ce_chunk": args.ce_chunk,
         "ce_autodiff_grad": args.ce_autodiff_grad,
+        "ce_every_position": args.ce_every_position,
         "ceilings": ceil,
         "compile_s": compile_s,
         "step_s_median": step_s,

@@ -387,51 +387,63 @@ def prefill(model: VLA, obs: Observation, prefix: Prefix | None = None) -> tuple
     return prefix, present(outs[0]), cache
 
 
-CE_CHUNK = 32  # positions per chunk of logits: [B, 32, V] float32 at a time, not [B, L, V]
+CE_CHUNK = 16  # rows of logits per chunk, per example: [B * 16, V] float32 at a time, not [B, L, V]
+CE_COMPACT = True  # logits only at target positions (False: at every position; benchmarks' baseline)
 
 
 def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) -> Float[Array, " b"]:
     """Next-token cross-entropy averaged over each example's `token_loss_mask` tokens (0 where none).
 
-    The logits over the vocabulary (257k for PaliGemma) are computed a chunk of positions at a time
-    under `jax.checkpoint`, so neither the forward nor the backward pass holds `[B, L, V]` float32
-    logits (27 GB at batch 32 with 200 tokens).
+    Only positions with a target get logits. The batch's positions are flattened and the targets moved
+    to the front (a stable sort, so in order), then the logits over the vocabulary (257k for PaliGemma)
+    are computed `CE_CHUNK * B` rows at a time under `jax.checkpoint`, and a chunk without targets is
+    skipped (`lax.cond`): neither pass holds `[B, L, V]` float32 logits (27 GB at batch 32 with 200
+    tokens), and the work follows the target count, not the padded length (the main job's batches have
+    ~500 targets in 32 x 71 positions; π0.5's full-size benchmark 60 of 199 per example). Positions
+    without a target never reach the logits, so a non-finite output there cannot reach the loss.
     """
     length = obs.tokens.shape[1]
     text_out = prefix_out[:, -length:][:, :-1]
-    targets = obs.tokens[:, 1:]
-    m = (obs.token_loss_mask & obs.token_mask)[:, 1:].astype(jnp.float32)
     b, n, d = text_out.shape
+    m = (obs.token_loss_mask & obs.token_mask)[:, 1:].reshape(b * n)
+    rows = jnp.repeat(jnp.arange(b), n)
+    if CE_COMPACT:
+        order = jnp.argsort(~m, stable=True)
+        x, t, w, rows = (
+            text_out.reshape(b * n, d)[order],
+            obs.tokens[:, 1:].reshape(b * n)[order],
+            m[order],
+            rows[order],
+        )
+    else:
+        x, t, w = text_out.reshape(b * n, d), obs.tokens[:, 1:].reshape(b * n), m
+    w = w.astype(jnp.float32)
 
-    def nll(x, t, w):  # [B, C, D] -> [B]: weighted negative log-likelihood of the targets
+    def nll(x, t, w):  # [C, D] -> [C]: weighted negative log-likelihood of the targets
         # logsumexp - target logit, the target picked by a comparison with an iota rather than a
         # gather: the gather's gradient is a scatter (and a transposed copy of the logits' gradient),
         # ~20 % of the main job's CPU train step; the comparison's is elementwise.
-        logits = model.llm.embedder.logits(x)
+        logits = model.llm.embedder.logits(jnp.where(w[:, None] > 0, x, 0))  # rows past the targets: 0
         hit = jax.lax.broadcasted_iota(t.dtype, logits.shape, logits.ndim - 1) == t[..., None]
         target = jnp.sum(jnp.where(hit, logits, 0.0), axis=-1)
-        return jnp.sum((jax.nn.logsumexp(logits, axis=-1) - target) * w, axis=1)
-
-    chunk = min(CE_CHUNK, n)
-    pad = (-n) % chunk
-    if pad:
-        text_out = jnp.pad(text_out, ((0, 0), (0, pad), (0, 0)))
-        targets = jnp.pad(targets, ((0, 0), (0, pad)))
-        m = jnp.pad(m, ((0, 0), (0, pad)))
-    k = (n + pad) // chunk
-    xs = (
-        text_out.reshape(b, k, chunk, d).swapaxes(0, 1),
-        targets.reshape(b, k, chunk).swapaxes(0, 1),
-        m.reshape(b, k, chunk).swapaxes(0, 1),
-    )
+        return (jax.nn.logsumexp(logits, axis=-1) - target) * w
 
     chunk_nll = jax.checkpoint(nll)
 
-    def body(total, inputs):
-        return total + chunk_nll(*inputs), None
+    def body(_, inputs):
+        if not CE_COMPACT:
+            return None, chunk_nll(*inputs)
+        skip = lambda x, t, w: jnp.zeros_like(w)
+        return None, jax.lax.cond(jnp.any(inputs[2] > 0), chunk_nll, skip, *inputs)
 
-    total, _ = jax.lax.scan(body, jnp.zeros((b,), jnp.float32), xs)
-    return total / jnp.maximum(jnp.sum(m, axis=1), 1.0)
+    chunk = min(CE_CHUNK * b, b * n)
+    pad = (-(b * n)) % chunk
+    if pad:
+        x, t, w = jnp.pad(x, ((0, pad), (0, 0))), jnp.pad(t, (0, pad)), jnp.pad(w, (0, pad))
+    k = (b * n + pad) // chunk
+    _, per = jax.lax.scan(body, None, (x.reshape(k, chunk, d), t.reshape(k, chunk), w.reshape(k, chunk)))
+    total = jax.ops.segment_sum(per.reshape(-1)[: b * n], rows, num_segments=b)
+    return total / jnp.maximum(jax.ops.segment_sum(w[: b * n], rows, num_segments=b), 1.0)
 
 
 def loss_terms(

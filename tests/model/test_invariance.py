@@ -273,7 +273,7 @@ def _chunked_ce(m, obs, prefix_out):
 
     old = vla.CE_CHUNK
     try:
-        vla.CE_CHUNK = 4  # 15 positions: 4 chunks, the last one padded
+        vla.CE_CHUNK = 4  # 2 x 15 positions in chunks of 8 rows: 4 chunks, the last one padded
         return vla.token_ce(m, obs, prefix_out)
     finally:
         vla.CE_CHUNK = old
@@ -305,3 +305,52 @@ def test_chunked_cross_entropy_has_the_direct_gradient():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(gx_c, gx_d, rtol=1e-4, atol=1e-7)
     assert float(jnp.abs(gx_d).max()) > 0
+
+
+def _ce_both_ways(m, obs, prefix_out):
+    """`token_ce` with logits at target positions only (the default) and at every position."""
+    from pi05 import vla
+
+    def ce(compact):
+        def f(x):
+            old = vla.CE_CHUNK, vla.CE_COMPACT
+            vla.CE_CHUNK, vla.CE_COMPACT = 4, compact
+            try:
+                return jnp.sum(vla.token_ce(m, obs, x)), vla.token_ce(m, obs, x)
+            finally:
+                vla.CE_CHUNK, vla.CE_COMPACT = old
+
+        return jax.value_and_grad(f, has_aux=True)(prefix_out)
+
+    return ce(True), ce(False)
+
+
+def _targets_in_both_rows(obs):
+    pos = jnp.arange(obs.tokens.shape[1])[None, :]
+    row = jnp.arange(obs.tokens.shape[0])[:, None]
+    target = jnp.where(row == 0, (pos >= 3) & (pos < 11), pos >= 6)  # 8 and 10 targets
+    return dataclasses.replace(obs, token_ar_mask=target, token_loss_mask=target)
+
+
+def test_cross_entropy_at_targets_only_equals_every_position():
+    """Sorting the targets to the front and skipping chunks without one changes nothing but the cost."""
+    m = small(max_token_len=16)
+    obs = _targets_in_both_rows(observation(m))
+    _, prefix_out, _ = _prefill(m, obs)
+    ((_, per_c), g_c), ((_, per_d), g_d) = _ce_both_ways(m, obs, prefix_out)
+    np.testing.assert_allclose(per_c, per_d, rtol=1e-5)
+    np.testing.assert_allclose(per_c, _direct_ce(m, obs, prefix_out), rtol=1e-5)
+    np.testing.assert_allclose(g_c, g_d, rtol=1e-4, atol=1e-7)
+    assert float(per_c[0]) != float(per_c[1])  # each example's own targets, not a batch mean
+
+
+def test_cross_entropy_ignores_outputs_at_positions_without_a_target():
+    """A non-finite output where no token is predicted leaves the loss and its gradient finite."""
+    m = small(max_token_len=16)
+    obs = _targets_in_both_rows(observation(m))
+    _, prefix_out, _ = _prefill(m, obs)
+    text = prefix_out.shape[1] - 16
+    bad = prefix_out.at[0, text + 12].set(jnp.nan).at[1, text + 2].set(jnp.inf)  # predict tokens 13 and 3
+    for (_, per), g in _ce_both_ways(m, obs, bad):
+        np.testing.assert_allclose(per, _direct_ce(m, obs, prefix_out), rtol=1e-5)
+        assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g[0, text + 12]).max()) == 0.0
