@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override a preset field (JSON value), e.g. --set model.patch_size=4 --set posttrain_steps=2700",
+        help="override a preset field (JSON value), e.g. --set model.patch_size=8 --set posttrain_steps=3600",
     )
     r.add_argument("--steps-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--data-scale", type=float, default=1.0, help=argparse.SUPPRESS)

@@ -266,7 +266,7 @@ _ALL = (
     ("laundry_in_basket", "MM"),
 )
 PRESETS = {
-    # CPU, 2 cores, < 15 minutes: 32 px images in 8 px patches, a 2-layer model, short chunks.
+    # CPU, 2 cores, < 15 minutes: 32 px images in 4 px patches, a 2-layer model, short chunks.
     "tiny": Preset(
         name="tiny",
         tasks=_ALL,
@@ -285,7 +285,11 @@ PRESETS = {
         openings={"dishes_in_sink": 512, "language_following": 512, "laundry_in_basket": 256},
         task_opening_steps={"laundry_in_basket": 64},
         opening_share=2.0,
-        model=ModelSize(vision_width=64, vision_depth=2),
+        # 4 px patches (session 17's default; 8 px before): an 8 px patch spans ~24 cm of the scene, room
+        # for more than one item, and with it the low level picked the named item no more often than
+        # chance; with 4 px it does in most picks (README "main job", sessions 16-17). The 2.3x
+        # costlier step fits 15 minutes since the cross-entropy computes logits at targets only.
+        model=ModelSize(vision_width=64, vision_depth=2, patch_size=4),
         # The base camera alone (session 14): half the ray casting and half the image tokens, so the
         # run fits 15 minutes; no state tokens in π0.5's prompts: with them the tiny model continues
         # the motion its state shows and does not look for the named item (README "main job").
@@ -308,7 +312,7 @@ PRESETS = {
         unroll=True,
         max_token_len=72,
         pretrain_steps=150,
-        posttrain_steps=3600,
+        posttrain_steps=2700,  # 3 600 at 8 px patches (sessions 13-16)
         lr=1.5e-3,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's

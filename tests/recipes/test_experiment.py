@@ -295,14 +295,16 @@ def test_bad_names_and_presets_raise():
 def test_preset_overrides_by_name():
     p = experiment.preset("tiny").overridden(
         [
-            "model.patch_size=4",
-            "posttrain_steps=2700",
+            "model.patch_size=8",
+            "posttrain_steps=3600",
             'task_weights={"items_in_drawer": 6}',
             "proprio_tasks=[]",
         ]
     )
-    assert p.model.patch_size == 4 and p.model.width == experiment.preset("tiny").model.width
-    assert p.posttrain_steps == 2700 and p.task_weights == {"items_in_drawer": 6}
+    tiny = experiment.preset("tiny")
+    assert (tiny.model.patch_size, tiny.posttrain_steps) == (4, 2700)
+    assert p.model.patch_size == 8 and p.model.width == tiny.model.width
+    assert p.posttrain_steps == 3600 and p.task_weights == {"items_in_drawer": 6}
     assert p.proprio_tasks == () and p.name == "tiny"
     for bad, match in [
         ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
