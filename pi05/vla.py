@@ -396,11 +396,14 @@ def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) ->
 
     Only positions with a target get logits. The batch's positions are flattened and the targets moved
     to the front (a stable sort, so in order), then the logits over the vocabulary (257k for PaliGemma)
-    are computed `CE_CHUNK * B` rows at a time under `jax.checkpoint`, and a chunk without targets is
-    skipped (`lax.cond`): neither pass holds `[B, L, V]` float32 logits (27 GB at batch 32 with 200
-    tokens), and the work follows the target count, not the padded length (the main job's batches have
-    ~500 targets in 32 x 71 positions; π0.5's full-size benchmark 60 of 199 per example). Positions
-    without a target never reach the logits, so a non-finite output there cannot reach the loss.
+    are computed `CE_CHUNK * B` rows at a time under `jax.checkpoint`, over the chunks that hold targets
+    only (a `lax.switch` over their count): neither pass holds `[B, L, V]` float32 logits (27 GB at
+    batch 32 with 200 tokens), and the work follows the target count, not the padded length (the main
+    job's batches have ~500 targets in 32 x 71 positions; π0.5's full-size benchmark 60 of 199 per
+    example). A scan that skipped empty chunks inside it (`lax.cond`) would still add a zero gradient of
+    the whole table per chunk in its backward (257k x 2048 floats on a GPU; session 17's first GPU
+    timing). Positions without a target never reach the logits, so a non-finite output there cannot
+    reach the loss.
     """
     length = obs.tokens.shape[1]
     text_out = prefix_out[:, -length:][:, :-1]
@@ -431,17 +434,30 @@ def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) ->
     chunk_nll = jax.checkpoint(nll)
 
     def body(_, inputs):
-        if not CE_COMPACT:
-            return None, chunk_nll(*inputs)
-        skip = lambda x, t, w: jnp.zeros_like(w)
-        return None, jax.lax.cond(jnp.any(inputs[2] > 0), chunk_nll, skip, *inputs)
+        return None, chunk_nll(*inputs)
 
     chunk = min(CE_CHUNK * b, b * n)
     pad = (-(b * n)) % chunk
     if pad:
         x, t, w = jnp.pad(x, ((0, pad), (0, 0))), jnp.pad(t, (0, pad)), jnp.pad(w, (0, pad))
     k = (b * n + pad) // chunk
-    _, per = jax.lax.scan(body, None, (x.reshape(k, chunk, d), t.reshape(k, chunk), w.reshape(k, chunk)))
+    xs = (x.reshape(k, chunk, d), t.reshape(k, chunk), w.reshape(k, chunk))
+
+    def first(m):  # the scan over the first m chunks only, the rest 0
+        def run(xs):
+            if m == 0:
+                return jnp.zeros((k, chunk), jnp.float32)
+            _, per = jax.lax.scan(body, None, jax.tree.map(lambda a: a[:m], xs))
+            return jnp.pad(per, ((0, k - m), (0, 0)))
+
+        return run
+
+    if CE_COMPACT:
+        # Scan only the chunks that hold targets (they come first): a switch over their count.
+        held = (jnp.sum(w > 0) + chunk - 1) // chunk
+        per = jax.lax.switch(held, [first(m) for m in range(k + 1)], xs)
+    else:
+        per = first(k)(xs)
     total = jax.ops.segment_sum(per.reshape(-1)[: b * n], rows, num_segments=b)
     return total / jnp.maximum(jax.ops.segment_sum(w[: b * n], rows, num_segments=b), 1.0)
 

@@ -354,3 +354,13 @@ def test_cross_entropy_ignores_outputs_at_positions_without_a_target():
     for (_, per), g in _ce_both_ways(m, obs, bad):
         np.testing.assert_allclose(per, _direct_ce(m, obs, prefix_out), rtol=1e-5)
         assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g[0, text + 12]).max()) == 0.0
+
+
+def test_cross_entropy_without_targets_is_zero():
+    m = small(max_token_len=16)
+    obs = observation(m)
+    obs = dataclasses.replace(obs, token_loss_mask=jnp.zeros_like(obs.token_mask))
+    _, prefix_out, _ = _prefill(m, obs)
+    for (_, per), g in _ce_both_ways(m, obs, prefix_out):
+        np.testing.assert_array_equal(per, 0.0)
+        np.testing.assert_array_equal(g, 0.0)
