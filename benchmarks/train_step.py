@@ -94,7 +94,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--ce-every-position",
         action="store_true",
-        help="logits at every text position, not only at targets (pi05.vla.CE_COMPACT off; before session 17)",
+        help="logits at every text position, not only at targets (pi05.vla.CE_COMPACT off; session 16)",
     )
     p.add_argument(
         "--ce-autodiff-grad",
