@@ -443,17 +443,18 @@ def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) ->
     k = (b * n + pad) // chunk
     xs = (x.reshape(k, chunk, d), t.reshape(k, chunk), w.reshape(k, chunk))
 
-    def first(m):  # the scan over the first m chunks only, the rest 0
+    def first(count):  # the scan over the first `count` chunks only, the rest 0
         def run(xs):
-            if m == 0:
+            if count == 0:
                 return jnp.zeros((k, chunk), jnp.float32)
-            _, per = jax.lax.scan(body, None, jax.tree.map(lambda a: a[:m], xs))
-            return jnp.pad(per, ((0, k - m), (0, 0)))
+            _, per = jax.lax.scan(body, None, jax.tree.map(lambda a: a[:count], xs))
+            return jnp.pad(per, ((0, k - count), (0, 0)))
 
         return run
 
     if CE_COMPACT:
-        # Scan only the chunks that hold targets (they come first): a switch over their count.
+        # Scan only the chunks that hold targets (they come first): a switch over their count, k + 1
+        # branches (k = ceil(L / CE_CHUNK), 5 in the main job, 13 at π0.5's 200 tokens).
         held = (jnp.sum(w > 0) + chunk - 1) // chunk
         per = jax.lax.switch(held, [first(m) for m in range(k + 1)], xs)
     else:
