@@ -15,7 +15,7 @@
 #   (session 17's first call, on an H200: train_step_full_gpu_s17_ce 1.163 s, _s17_dense 1.164 s,
 #   inference_gpu_s17. That loss skipped empty chunks with a `lax.cond` inside the scan, whose backward
 #   still added a zero table gradient per chunk; it now scans only the chunks that hold targets.)
-#   1. train_step_full_gpu_s17b_ce: logits only at targets (`pi05.vla.CE_COMPACT`), with a profile
+#   1. train_step_full_gpu_s17b_ce: logits only at targets (`pi05.token_loss.CE_COMPACT`), with a profile
 #      of 2 more steps                                                                          (~110 s)
 #   2. train_step_full_gpu_s17b_dense: every position in chunks of 32 per example (session 16's loss),
 #      the baseline                                                                               (~80 s)

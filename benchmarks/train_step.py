@@ -89,12 +89,15 @@ def add_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
     p.add_argument(
-        "--ce-chunk", type=int, default=None, help="rows per example per CE logits chunk (pi05.vla.CE_CHUNK)"
+        "--ce-chunk",
+        type=int,
+        default=None,
+        help="rows per example per CE logits chunk (pi05.token_loss.CE_CHUNK)",
     )
     p.add_argument(
         "--ce-every-position",
         action="store_true",
-        help="logits at every text position, not only at targets (pi05.vla.CE_COMPACT off; session 16)",
+        help="logits at every text position (session 16's loss; pi05.token_loss.CE_COMPACT off)",
     )
     p.add_argument(
         "--ce-autodiff-grad",
@@ -119,13 +122,13 @@ LORA_RULES = (
 
 def model_config(args):
     if args.ce_chunk:  # rows per example per chunk: smaller [B * chunk, V] float32 logits in the loss
-        import pi05.vla
+        import pi05.token_loss
 
-        pi05.vla.CE_CHUNK = args.ce_chunk
+        pi05.token_loss.CE_CHUNK = args.ce_chunk
     if args.ce_every_position:  # the baseline of session 17's change
-        import pi05.vla
+        import pi05.token_loss
 
-        pi05.vla.CE_COMPACT = False
+        pi05.token_loss.CE_COMPACT = False
     if args.ce_autodiff_grad:  # the baseline of session 16's change: autodiff's float32 cotangent matmuls
         from pi05.nn import layers
 

@@ -269,14 +269,14 @@ def _direct_ce(m, obs, prefix_out):
 
 
 def _chunked_ce(m, obs, prefix_out):
-    from pi05 import vla
+    from pi05 import token_loss
 
-    old = vla.CE_CHUNK
+    old = token_loss.CE_CHUNK
     try:
-        vla.CE_CHUNK = 4  # 2 x 15 positions in chunks of 8 rows: 4 chunks, the last one padded
-        return vla.token_ce(m, obs, prefix_out)
+        token_loss.CE_CHUNK = 4  # 2 x 15 positions in chunks of 8 rows: 4 chunks, the last one padded
+        return token_loss.token_ce(m, obs, prefix_out)
     finally:
-        vla.CE_CHUNK = old
+        token_loss.CE_CHUNK = old
 
 
 def test_chunked_cross_entropy_equals_direct():
@@ -309,16 +309,16 @@ def test_chunked_cross_entropy_has_the_direct_gradient():
 
 def _ce_both_ways(m, obs, prefix_out):
     """`token_ce` with logits at target positions only (the default) and at every position."""
-    from pi05 import vla
+    from pi05 import token_loss
 
     def ce(compact):
         def f(x):
-            old = vla.CE_CHUNK, vla.CE_COMPACT
-            vla.CE_CHUNK, vla.CE_COMPACT = 4, compact
+            old = token_loss.CE_CHUNK, token_loss.CE_COMPACT
+            token_loss.CE_CHUNK, token_loss.CE_COMPACT = 4, compact
             try:
-                return jnp.sum(vla.token_ce(m, obs, x)), vla.token_ce(m, obs, x)
+                return jnp.sum(token_loss.token_ce(m, obs, x)), token_loss.token_ce(m, obs, x)
             finally:
-                vla.CE_CHUNK, vla.CE_COMPACT = old
+                token_loss.CE_CHUNK, token_loss.CE_COMPACT = old
 
         return jax.value_and_grad(f, has_aux=True)(prefix_out)
 
