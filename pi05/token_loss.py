@@ -85,7 +85,7 @@ def token_ce(model: VLA, obs: Observation, prefix_out: Float[Array, "b p d"]) ->
         # Scan only the chunks that hold targets (they come first): a switch over their count, k + 1
         # branches (k = ceil(L / CE_CHUNK), 5 in the main job, 13 at π0.5's 200 tokens).
         held = (jnp.sum(w > 0) + chunk - 1) // chunk
-        per = jax.lax.switch(held, [first(m) for m in range(k + 1)], xs)
+        per = jax.lax.switch(held, [first(c) for c in range(k + 1)], xs)
     else:
         per = first(k)(xs)
     total = jax.ops.segment_sum(per.reshape(-1)[: b * n], rows, num_segments=b)
