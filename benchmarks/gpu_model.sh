@@ -15,11 +15,11 @@
 #   (session 17's first call, on an H200: train_step_full_gpu_s17_ce 1.163 s, _s17_dense 1.164 s,
 #   inference_gpu_s17. That loss skipped empty chunks with a `lax.cond` inside the scan, whose backward
 #   still added a zero table gradient per chunk; it now scans only the chunks that hold targets.)
-#   1. train_step_full_gpu_s17b_ce: logits only at targets (`pi05.token_loss.CE_COMPACT`), with a profile
+#   1. train_step_full_gpu_s18_ce: logits only at targets (`pi05.token_loss.CE_COMPACT`), with a profile
 #      of 2 more steps                                                                          (~110 s)
-#   2. train_step_full_gpu_s17b_dense: every position in chunks of 32 per example (session 16's loss),
+#   2. train_step_full_gpu_s18_dense: every position in chunks of 32 per example (session 16's loss),
 #      the baseline                                                                               (~80 s)
-#   3. train_step_full_gpu_s17b_ce64: logits only at targets, chunks of 64 rows per example       (~80 s)
+#   3. train_step_full_gpu_s18_ce64: logits only at targets, chunks of 64 rows per example       (~80 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -44,7 +44,7 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 T="python benchmarks/train_step.py --steps 5 --no-ema --attn cudnn --mu-bf16 --nu-bf16 --bf16-grads"
-step train_step_full_gpu_s17b_ce 110 $T --profile 2 --tag _s17b_ce
-step train_step_full_gpu_s17b_dense 80 $T --ce-every-position --ce-chunk 32 --tag _s17b_dense
-step train_step_full_gpu_s17b_ce64 80 $T --ce-chunk 64 --tag _s17b_ce64
+step train_step_full_gpu_s18_ce 110 $T --profile 2 --tag _s18_ce
+step train_step_full_gpu_s18_dense 80 $T --ce-every-position --ce-chunk 32 --tag _s18_dense
+step train_step_full_gpu_s18_ce64 80 $T --ce-chunk 64 --tag _s18_ce64
 for s in "${skipped[@]}"; do echo "skipped: $s"; done
