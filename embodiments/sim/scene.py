@@ -130,12 +130,12 @@ def build(config: SceneConfig) -> mujoco.MjModel:
     if robot.base_camera_mount is None:  # the record's external camera: fixed in the world
         # Framed on the counter's item slots and the sink (x 0.3-0.75, y -0.45-0.17), looking 60 deg
         # down: at 32 px an item is 4-7 px (the wider 60 deg view from 1.35 m made it a 2-3 px blob).
-        world.add_camera(
-            name=robot.base_camera,
-            pos=[0.88, -0.14, h + 0.69],
-            xyaxes=[0, 1, 0, -0.866, 0, 0.5],
-            fovy=42,
-        )
+        # With a drawer, on the slots and the cabinet instead (y -0.2-0.55; farther back and wider, an
+        # item ~0.73x as large): the sink's framing left the cabinet, its handle and the open drawer
+        # out of the picture (session 18), so only the robot state could tell where the handle was and
+        # whether the drawer had opened.
+        pos, fovy = ([1.0, 0.13, h + 0.8], 48) if config.drawer else ([0.88, -0.14, h + 0.69], 42)
+        world.add_camera(name=robot.base_camera, pos=pos, xyaxes=[0, 1, 0, -0.866, 0, 0.5], fovy=fovy)
     if config.counter:
         counter = world.add_body(name="counter", pos=[0.6, 0, h])
         _box(counter, "counter_top", (0.4, 0.7, 0.02), (0, 0, -0.02), rgba=(0.8, 0.75, 0.65, 1))

@@ -100,9 +100,9 @@ def test_fixed_palette_keeps_fixture_colours_and_varies_items():
 
 def test_dishes_expert_takes_the_nearest_item_first():
     t = task("dishes_in_sink")
-    states = jax.vmap(t.reset)(jax.random.split(jax.random.key(2), 6))
-    _, _, item = jax.vmap(experts.expert(t))(states)
-    dist = np.linalg.norm(np.asarray(jax.vmap(t.item_pos)(states))[:, :, :2], axis=-1)
+    states = host.HostSim(t).reset(jax.random.split(jax.random.key(2), 6))
+    _, _, item = jax.jit(jax.vmap(experts.expert(t)))(states)
+    dist = np.linalg.norm(np.asarray(jax.jit(jax.vmap(t.item_pos))(states))[:, :, :2], axis=-1)
     np.testing.assert_array_equal(np.asarray(item), dist.argmin(-1))
     assert len(set(np.asarray(item).tolist())) > 1  # not simply item 0 every time
 
@@ -123,13 +123,21 @@ def test_language_following_items_have_distinct_colours():
         scene.sample_items(keys[0], 7, allowed, True, True)
 
 
+@functools.cache
+def _tiago_eval_scenes():
+    """32 unseen laundry scenes at reset. C MuJoCo's reset (`HostSim`) gives MJX's state without
+    compiling MJX's forward pass, which took ~55 s of each camera test on the CPU."""
+    t = household.make("laundry_in_basket", split="eval", image_size=16)
+    return t, host.HostSim(t).reset(jax.random.split(jax.random.key(3), 32))
+
+
 def test_tiago_head_camera_sees_the_floor_from_the_first_frame():
     """The head camera sat inside the head links' capsules and saw only them; the head also started
     level and tilted down only under its servo. At reset it now looks down at the floor."""
     import mujoco
 
-    task = household.make("laundry_in_basket", image_size=16)
-    st = task.reset(jax.random.key(0))
+    task, states = _tiago_eval_scenes()
+    st = jax.tree.map(lambda x: x[0], states)
     m = task.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(st.data.qpos)
@@ -141,7 +149,7 @@ def test_tiago_head_camera_sees_the_floor_from_the_first_frame():
     groups = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # what the ray-cast renderer sees
     dist = mujoco.mj_ray(m, d, d.cam_xpos[cid], view, groups, 1, -1, hit)
     assert dist > 0.5 and m.geom_bodyid[hit[0]] == 0, (dist, hit)  # the floor (a world geom), not the head
-    img = np.asarray(task.images(st)["base_0_rgb"])
+    img = np.asarray(jax.jit(task.images)(st)["base_0_rgb"])
     floor = np.asarray(st.layout.geom_rgba)[hit[0], :3] * 2 - 1
     assert np.abs(img[8, 8] - floor).max() < 0.7  # the image centre has the floor's colour (shaded)
 
@@ -158,11 +166,10 @@ def test_laundry_item_and_basket_start_in_the_head_cameras_view():
     """The item and the basket are in the head camera's picture at the start (before, the item lay
     anywhere around the robot: 8 % of eval scenes had it within the camera's view), so a policy that
     sees only the current frame can find both."""
-    task = household.make("laundry_in_basket", split="eval", image_size=16)
+    task, st = _tiago_eval_scenes()
     cid = task.cams["base_0_rgb"]
     half = np.tan(np.deg2rad(task.mj_model.cam_fovy[cid]) / 2)
-    st = jax.vmap(task.reset)(jax.random.split(jax.random.key(3), 32))
-    d = jax.tree.map(np.asarray, st.data)  # the fixtures' per-scene positions are in the data, not mj_model
+    d = st.data  # the fixtures' per-scene positions are in the data, not mj_model
     for i in range(32):
         rot = d.cam_xmat[i, cid].reshape(3, 3)  # camera axes in the world: x right, y up, -z forward
         for body in (task.item_body[0], task.fixture_body["basket"]):
@@ -174,6 +181,14 @@ def test_laundry_item_and_basket_start_in_the_head_cameras_view():
         assert 0.8 <= np.linalg.norm(item) <= 1.05 and np.linalg.norm(basket - item) >= 0.45
 
 
+@functools.cache
+def _reset_once(name):
+    """A task and its MJX reset state, compiled once for all the cases that share it (eager, the
+    reset took ~50 s per case on the CPU)."""
+    t = task(name)
+    return t, jax.jit(t.reset)(jax.random.key(4))
+
+
 @pytest.mark.parametrize(("name", "offset", "grabbed"), [
     ("laundry_in_basket", 0.05, True),  # cloth: anywhere over its footprint (towel / shirt half y >= 6 cm)
     ("laundry_in_basket", 0.10, False),  # past the footprint's edge + 1 cm
@@ -181,8 +196,7 @@ def test_laundry_item_and_basket_start_in_the_head_cameras_view():
     ("dishes_in_sink", 0.03, True),
 ])  # fmt: skip
 def test_grasp_assist_takes_cloth_anywhere_over_it(name, offset, grabbed):
-    task = household.make(name, image_size=8)
-    st = task.reset(jax.random.key(4))
+    task, st = _reset_once(name)
     d = st.data
     item = task.item_body[0]
     site = d.xpos[item] + d.xmat[item] @ jnp.array([0.0, offset, 0.0])  # sideways in the item's frame
@@ -221,3 +235,40 @@ def test_observe_batch_equals_vmap_of_observe():
     for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(np.std(np.asarray(got["images"]["base_0_rgb"]))) > 0.01  # a real image, not a constant
+
+
+def test_drawer_and_item_are_in_the_base_cameras_view_and_opening_shows():
+    """The Panda's base camera was framed on the counter slots and the sink only: the cabinet, its
+    handle and the open drawer lay outside the picture, and opening the drawer changed no pixel of it
+    (session 18), so nothing but the robot state could tell where the handle was or whether the drawer
+    had opened. With a drawer the camera now frames the slots and the cabinet."""
+    import copy
+
+    import mujoco
+
+    from embodiments.sim import scene
+
+    t = household.make("items_in_drawer", split="eval", image_size=32)
+    cid = t.cams["base_0_rgb"]
+    half = np.tan(np.deg2rad(t.mj_model.cam_fovy[cid]) / 2)
+    st = host.HostSim(t).reset(jax.random.split(jax.random.key(5), 8))
+    images = jax.jit(jax.vmap(t.images))
+    m = copy.deepcopy(t.mj_model)
+    opened = []
+    for i in range(8):
+        m.body_pos[:] = st.layout.body_pos[i]
+        d = mujoco.MjData(m)
+        d.qpos[:] = st.data.qpos[i]
+        d.qpos[t.drawer_qadr] = 0.9 * scene.DRAWER_TRAVEL
+        mujoco.mj_forward(m, d)
+        rot = d.cam_xmat[cid].reshape(3, 3)  # camera axes in the world: x right, y up, -z forward
+        handle = d.site_xpos[t.handle_site]  # where the hand pulls, the drawer open
+        for p in (st.data.xpos[i, t.item_body[0]], handle, st.data.site_xpos[i, t.handle_site]):
+            c = rot.T @ (p - d.cam_xpos[cid])
+            u, v = c[0] / -c[2], c[1] / -c[2]
+            assert c[2] < 0 and abs(u) < 0.9 * half and abs(v) < 0.9 * half, (i, p, u, v, half)
+        opened.append(host.host_data(m, d))
+    st_open = dataclasses.replace(st, data=jax.tree.map(lambda *x: np.stack(x), *opened))
+    a, b = (np.asarray(images(s)["base_0_rgb"]) for s in (st, st_open))
+    changed = (np.abs(a - b).max(-1) > 0.08).sum((1, 2))  # > 10 of 255 levels, in [-1, 1]
+    assert changed.min() >= 16, changed  # of 1 024 pixels; the sink's framing: 0
