@@ -398,8 +398,9 @@ def test_preset_unroll_changes_speed_not_numbers():
         "flow_mask": jnp.ones((n,), bool),
     }
     loss = vla_loss(ce_weight=1.0, flow_weight=10.0)
-    la, ma = loss(a, batch, jr.key(1))
-    lb, mb = loss(b, batch, jr.key(1))
+    run = eqx.filter_jit(loss)  # eager, the two models' ops dispatched one by one took ~60 s on the CPU
+    la, ma = run(a, batch, jr.key(1))
+    lb, mb = run(b, batch, jr.key(1))
     assert np.isfinite(float(la)) and float(ma["ce"]) > 0 and float(ma["flow"]) > 0
     np.testing.assert_allclose(float(la), float(lb), rtol=1e-5)
     np.testing.assert_allclose(float(ma["flow"]), float(mb["flow"]), rtol=1e-5)
