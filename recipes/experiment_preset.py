@@ -295,10 +295,10 @@ PRESETS = {
         # the motion its state shows and does not look for the named item (README "main job").
         wrist_camera=False,
         proprio=False,
-        # ... except the drawer's: without them the tiny model cannot tell reaching for the handle from
-        # pulling it (same subtask, same place) and never opened it (session 15: with its 64 demos and
-        # its state 0.03 ± 0.03, without the state 0.00).
-        proprio_tasks=("items_in_drawer",),
+        # The drawer's prompts kept the state (sessions 15-17) while the base camera did not see the
+        # cabinet; since session 18 it does, and without the state the default run passed four checks
+        # (the drawer 0.01 ± 0.02), with it three (0.00): README "main job", session 18.
+        proprio_tasks=(),
         weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
         # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
         # weight (3 % -> ~9 % of post-training), the laundry's at 2x (with its openings: ~19 %).

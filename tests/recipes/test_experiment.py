@@ -298,14 +298,14 @@ def test_preset_overrides_by_name():
             "model.patch_size=8",
             "posttrain_steps=3600",
             'task_weights={"items_in_drawer": 6}',
-            "proprio_tasks=[]",
+            'proprio_tasks=["items_in_drawer"]',
         ]
     )
     tiny = experiment.preset("tiny")
-    assert (tiny.model.patch_size, tiny.posttrain_steps) == (4, 2700)
+    assert (tiny.model.patch_size, tiny.posttrain_steps, tiny.proprio_tasks) == (4, 2700, ())
     assert p.model.patch_size == 8 and p.model.width == tiny.model.width
     assert p.posttrain_steps == 3600 and p.task_weights == {"items_in_drawer": 6}
-    assert p.proprio_tasks == () and p.name == "tiny"
+    assert p.proprio_tasks == ("items_in_drawer",) and p.name == "tiny"
     for bad, match in [
         ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
         ("model.patch=4", "ModelSize has no field 'patch'"),
