@@ -14,7 +14,9 @@
 # timed "mlp", "dots" and "none" with microbatches, none faster):
 #   (session 17's first call, on an H200: train_step_full_gpu_s17_ce 1.163 s, _s17_dense 1.164 s,
 #   inference_gpu_s17. That loss skipped empty chunks with a `lax.cond` inside the scan, whose backward
-#   still added a zero table gradient per chunk; it now scans only the chunks that hold targets.)
+#   still added a zero table gradient per chunk; it now scans only the chunks that hold targets.
+#   Session 18, H200, the steps below as they stand: _s18_ce 1.128 s, _s18_dense 1.157 s, _s18_ce64
+#   1.121 s. Retag them before the next call.)
 #   1. train_step_full_gpu_s18_ce: logits only at targets (`pi05.token_loss.CE_COMPACT`), with a profile
 #      of 2 more steps                                                                          (~110 s)
 #   2. train_step_full_gpu_s18_dense: every position in chunks of 32 per example (session 16's loss),
