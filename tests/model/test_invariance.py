@@ -316,7 +316,8 @@ def _ce_both_ways(m, obs, prefix_out):
             old = token_loss.CE_CHUNK, token_loss.CE_COMPACT
             token_loss.CE_CHUNK, token_loss.CE_COMPACT = 4, compact
             try:
-                return jnp.sum(token_loss.token_ce(m, obs, x)), token_loss.token_ce(m, obs, x)
+                per = token_loss.token_ce(m, obs, x)
+                return jnp.sum(per), per
             finally:
                 token_loss.CE_CHUNK, token_loss.CE_COMPACT = old
 
