@@ -9,19 +9,16 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json); the train steps are full FT at batch 32, remat "full",
-# cuDNN attention, bf16 optimizer state and gradients (the fastest setting that fits 80 GB: session 16
-# timed "mlp", "dots" and "none" with microbatches, none faster):
-#   (session 17's first call, on an H200: train_step_full_gpu_s17_ce 1.163 s, _s17_dense 1.164 s,
-#   inference_gpu_s17. That loss skipped empty chunks with a `lax.cond` inside the scan, whose backward
-#   still added a zero table gradient per chunk; it now scans only the chunks that hold targets.
-#   Session 18, H200, the steps below as they stand: _s18_ce 1.128 s, _s18_dense 1.157 s, _s18_ce64
-#   1.121 s. Retag them before the next call.)
-#   1. train_step_full_gpu_s18_ce: logits only at targets (`pi05.token_loss.CE_COMPACT`), with a profile
-#      of 2 more steps                                                                          (~110 s)
-#   2. train_step_full_gpu_s18_dense: every position in chunks of 32 per example (session 16's loss),
-#      the baseline                                                                               (~80 s)
-#   3. train_step_full_gpu_s18_ce64: logits only at targets, chunks of 64 rows per example       (~80 s)
+# Steps (results in benchmarks/results/<name>.json). Session 19: `sample_actions` at batch 1, unrolled, fused
+# layout, under compiler settings the earlier calls did not try (the flow steps are bound by ~12 small
+# kernels per expert layer, session 6's profile):
+#   (sessions 17-18 timed the train steps: train_step_full_gpu_s17_*, _s18_ce 1.128 s, _s18_dense 1.157 s,
+#   _s18_ce64 1.121 s on an H200. Retag the steps below before the next call.)
+#   1. inference_gpu_s19: XLA's default flags, the baseline of the call                       (~110 s)
+#   2. inference_gpu_s19_tga: `--xla_gpu_triton_gemm_any=true` (the autotuner may pick a Triton GEMM for
+#      any matmul, the 50-row flow-step GEMMs included)                                        (~110 s)
+#   3. inference_gpu_s19_cudnn: cuDNN fused attention (`--attn cudnn`)                         (~110 s)
+#   4. inference_gpu_s19_cublas: `--xla_gpu_enable_triton_gemm=false` (cuBLAS for every matmul) (~110 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -45,8 +42,9 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-T="python benchmarks/train_step.py --steps 5 --no-ema --attn cudnn --mu-bf16 --nu-bf16 --bf16-grads"
-step train_step_full_gpu_s18_ce 110 $T --profile 2 --tag _s18_ce
-step train_step_full_gpu_s18_dense 80 $T --ce-every-position --ce-chunk 32 --tag _s18_dense
-step train_step_full_gpu_s18_ce64 80 $T --ce-chunk 64 --tag _s18_ce64
+I="python benchmarks/inference.py --unroll --batches 1 --skip-infer"
+step inference_gpu_s19 110 $I --tag _s19
+step inference_gpu_s19_tga 110 env XLA_FLAGS=--xla_gpu_triton_gemm_any=true $I --tag _s19_tga
+step inference_gpu_s19_cudnn 110 $I --attn cudnn --tag _s19_cudnn
+step inference_gpu_s19_cublas 110 env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $I --tag _s19_cublas
 for s in "${skipped[@]}"; do echo "skipped: $s"; done
