@@ -44,6 +44,9 @@ class Preset:
     task_items: dict[str, int] = dataclasses.field(default_factory=dict)  # per-task item count override
     # "random" (fixtures tinted per scene) or "fixed" (fixture colours fixed; items, layout, light vary)
     palette: str = "random"
+    # Fixtures ("sink", "cabinet") placed at the centre of their range in every scene, training and
+    # evaluation alike (`TaskConfig.fixed_fixtures`; items, colours and light still vary).
+    fixed_fixtures: tuple[str, ...] = ()
     # Episode openings: per task, this many more training scenes recorded for their first
     # `opening_steps` control steps only (the approach and grasp: where the policy must find the item in
     # the image), a cheap way to show the model many more scenes. They join the task's robot data
@@ -144,6 +147,11 @@ class Preset:
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
         if bad_os:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
+        from embodiments.sim.tasks import FIXTURE_RANGES
+
+        bad_ff = sorted(set(self.fixed_fixtures) - set(FIXTURE_RANGES))
+        if bad_ff:
+            raise ValueError(f"Preset.fixed_fixtures: expected names among {sorted(FIXTURE_RANGES)}, got {bad_ff}")
         if self.control not in ("ee", "joint"):
             raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
         mobile = "MM" in kinds.values()
@@ -171,6 +179,7 @@ class Preset:
         d["eval_tasks"] = tuple(d["eval_tasks"])
         d["subtask_where"] = tuple(d.get("subtask_where", ()))
         d["proprio_tasks"] = tuple(d.get("proprio_tasks", ()))
+        d["fixed_fixtures"] = tuple(d.get("fixed_fixtures", ()))
         if "model" in d:
             d["model"] = ModelSize(**d["model"])
         return cls(**d)
@@ -200,6 +209,7 @@ class Preset:
             n_items=self.task_items.get(name),
             image_size=self.image_size,
             palette=self.palette,
+            fixed_fixtures=self.fixed_fixtures,
             subtask_where=name in self.subtask_where,
             wrist_camera=self.wrist_camera,
             **({"start_jitter": self.start_jitter} if self.start_jitter and kind in ("ME", "CE") else {}),

@@ -31,6 +31,8 @@ from embodiments.sim import render, robots, scene
 
 # Scenes per group of `Task.observe_batch` on the CPU (2 and 4 were fastest for 64 scenes of 32 px).
 CPU_OBSERVE_GROUP = 4
+# Where each movable fixture's body is placed per scene: uniform (x, y) ranges in metres.
+FIXTURE_RANGES = {"sink": ((0.5, 0.6), (-0.42, -0.33)), "cabinet": ((0.55, 0.65), (0.33, 0.42))}
 
 
 def lenient(fn):
@@ -63,6 +65,10 @@ class TaskConfig:
     # "random": every fixture (counter, sink, walls, ...) gets a random tint per scene (domain
     # randomisation); "fixed": fixtures keep the scene's default colours, items and light still vary.
     palette: str = "random"
+    # Fixtures ("sink", "cabinet") that sit at the centre of their placement range in every scene
+    # instead of a sampled spot (items, colours and light still vary): the drawer's handle is hidden
+    # behind the cabinet's top from the base camera, so a policy that cannot see it must know where it is.
+    fixed_fixtures: tuple[str, ...] = ()
     # Pick subtasks also say where the item is ("pick up the red cup back left": the counter slot's row
     # and column, `experts.where_words`), so the high level grounds the named item in text and the low
     # level goes to a named place (the subtask as a spatial step, as embodied chain-of-thought does).
@@ -78,6 +84,11 @@ class TaskConfig:
     def __post_init__(self):
         if self.palette not in ("random", "fixed"):
             raise ValueError(f"TaskConfig.palette: expected 'random' or 'fixed', got {self.palette!r}")
+        bad = sorted(set(self.fixed_fixtures) - set(FIXTURE_RANGES))
+        if bad:
+            raise ValueError(
+                f"TaskConfig.fixed_fixtures: expected names among {sorted(FIXTURE_RANGES)}, got {bad}"
+            )
         if self.split not in scene.SPLITS:
             raise ValueError(f"TaskConfig.split: expected one of {sorted(scene.SPLITS)}, got {self.split!r}")
         if self.horizon < 1:
@@ -188,15 +199,17 @@ class Task:
 
     # ----- reset ------------------------------------------------------------------------------
     def _fixtures(self, key: PRNGKeyArray, body_pos: Array) -> Array:
-        """Per-scene fixture placement; subclasses with other fixtures override."""
-        k = jax.random.split(key, 4)
-        u = lambda k, lo, hi: jax.random.uniform(k, (), minval=lo, maxval=hi)
-        if "sink" in self.fixture_body:
-            b = self.fixture_body["sink"]
-            body_pos = body_pos.at[b, :2].set(jnp.stack([u(k[0], 0.5, 0.6), u(k[1], -0.42, -0.33)]))
-        if "cabinet" in self.fixture_body:
-            b = self.fixture_body["cabinet"]
-            body_pos = body_pos.at[b, :2].set(jnp.stack([u(k[2], 0.55, 0.65), u(k[3], 0.33, 0.42)]))
+        """Per-scene fixture placement (`FIXTURE_RANGES`; `TaskConfig.fixed_fixtures` at the centre)."""
+        k = jax.random.split(key, 2 * len(FIXTURE_RANGES))
+        for i, (name, ranges) in enumerate(FIXTURE_RANGES.items()):
+            if name not in self.fixture_body:
+                continue
+            fixed = name in self.config.fixed_fixtures
+            xy = [
+                (lo + hi) / 2 if fixed else jax.random.uniform(k[2 * i + j], (), minval=lo, maxval=hi)
+                for j, (lo, hi) in enumerate(ranges)
+            ]
+            body_pos = body_pos.at[self.fixture_body[name], :2].set(jnp.asarray(xy, jnp.float32))
         return body_pos
 
     def _layout(self, key: PRNGKeyArray) -> tuple[scene.Layout, PRNGKeyArray]:

@@ -299,6 +299,7 @@ def test_preset_overrides_by_name():
             "posttrain_steps=3600",
             'task_weights={"items_in_drawer": 6}',
             'proprio_tasks=["items_in_drawer"]',
+            'fixed_fixtures=["sink"]',
         ]
     )
     tiny = experiment.preset("tiny")
@@ -306,11 +307,13 @@ def test_preset_overrides_by_name():
     assert p.model.patch_size == 8 and p.model.width == tiny.model.width
     assert p.posttrain_steps == 3600 and p.task_weights == {"items_in_drawer": 6}
     assert p.proprio_tasks == ("items_in_drawer",) and p.name == "tiny"
+    assert p.fixed_fixtures == ("sink",) and p.make_task("dishes_in_sink").config.fixed_fixtures == ("sink",)
     for bad, match in [
         ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
         ("model.patch=4", "ModelSize has no field 'patch'"),
         ("posttrain_steps", "expected field=value"),
         ("model.patch_size=5", "patch_size"),  # the preset's own check: 32 px in 5 px patches
+        ('fixed_fixtures=["sofa"]', r"Preset\.fixed_fixtures"),
     ]:
         with pytest.raises(ValueError, match=match):
             experiment.preset("tiny").overridden([bad])

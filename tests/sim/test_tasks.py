@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from embodiments.sim import experts, host, household
+from embodiments.sim import experts, host, household, tasks
 from recipes import evaluate
 
 NAMES = household.names()
@@ -96,6 +96,22 @@ def test_fixed_palette_keeps_fixture_colours_and_varies_items():
     np.testing.assert_array_equal(np.asarray(lay_f.body_pos), np.asarray(lay_r.body_pos))  # same layouts
     with pytest.raises(ValueError, match=r"TaskConfig\.palette"):
         household.make("dishes_in_sink", image_size=8, palette="pastel")
+
+
+def test_fixed_fixtures_sit_at_the_range_centre_and_the_rest_still_varies():
+    keys = jax.random.split(jax.random.key(6), 4)
+    fixed = household.make("items_in_drawer", image_size=8, fixed_fixtures=("cabinet",))
+    rand = household.make("items_in_drawer", image_size=8)
+    lay_f = jax.vmap(lambda k: fixed.initial(k)[0])(keys)
+    lay_r = jax.vmap(lambda k: rand.initial(k)[0])(keys)
+    cab, sink = fixed.fixture_body["cabinet"], fixed.fixture_body["sink"]
+    centre = np.mean(np.asarray(tasks.FIXTURE_RANGES["cabinet"]), axis=1)
+    np.testing.assert_allclose(np.asarray(lay_f.body_pos[:, cab, :2]), np.broadcast_to(centre, (4, 2)))
+    assert np.ptp(np.asarray(lay_r.body_pos[:, cab, :2]), axis=0).min() > 0.01  # sampled: it moves
+    # The other draws are untouched: the sink lies where it does without the option.
+    np.testing.assert_array_equal(np.asarray(lay_f.body_pos[:, sink]), np.asarray(lay_r.body_pos[:, sink]))
+    with pytest.raises(ValueError, match=r"TaskConfig\.fixed_fixtures.*sofa"):
+        household.make("items_in_drawer", image_size=8, fixed_fixtures=("sofa",))
 
 
 def test_dishes_expert_takes_the_nearest_item_first():
