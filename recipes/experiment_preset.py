@@ -151,7 +151,8 @@ class Preset:
 
         bad_ff = sorted(set(self.fixed_fixtures) - set(FIXTURE_RANGES))
         if bad_ff:
-            raise ValueError(f"Preset.fixed_fixtures: expected names among {sorted(FIXTURE_RANGES)}, got {bad_ff}")
+            known = sorted(FIXTURE_RANGES)
+            raise ValueError(f"Preset.fixed_fixtures: expected names among {known}, got {bad_ff}")
         if self.control not in ("ee", "joint"):
             raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
         mobile = "MM" in kinds.values()
