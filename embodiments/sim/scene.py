@@ -92,20 +92,21 @@ def _box(body, name: str, half, pos, rgba=(0.7, 0.7, 0.7, 1.0), bits=FIXTURE_BIT
     return body.add_geom(name=name, type=BOX, size=list(half), pos=list(pos), rgba=list(rgba), **bits)
 
 
-def _container(body, prefix: str, half_xy, height: float, wall: float = 0.01):
+def _container(body, prefix: str, half_xy, height: float, wall: float = 0.01, rgba=(0.7, 0.7, 0.7, 1.0)):
     """An open-top box: floor + four walls, inner floor at the body origin."""
     hx, hy = half_xy
-    _box(body, f"{prefix}_floor", (hx, hy, wall), (0, 0, -wall))
-    _box(body, f"{prefix}_wall_n", (hx, wall, height / 2), (0, hy, height / 2))
-    _box(body, f"{prefix}_wall_s", (hx, wall, height / 2), (0, -hy, height / 2))
-    _box(body, f"{prefix}_wall_e", (wall, hy, height / 2), (hx, 0, height / 2))
-    _box(body, f"{prefix}_wall_w", (wall, hy, height / 2), (-hx, 0, height / 2))
+    _box(body, f"{prefix}_floor", (hx, hy, wall), (0, 0, -wall), rgba)
+    _box(body, f"{prefix}_wall_n", (hx, wall, height / 2), (0, hy, height / 2), rgba)
+    _box(body, f"{prefix}_wall_s", (hx, wall, height / 2), (0, -hy, height / 2), rgba)
+    _box(body, f"{prefix}_wall_e", (wall, hy, height / 2), (hx, 0, height / 2), rgba)
+    _box(body, f"{prefix}_wall_w", (wall, hy, height / 2), (-hx, 0, height / 2), rgba)
 
 
 # Fixture geometry shared by the builder and the tasks' region tests (metres).
 SINK_HALF, SINK_DEPTH = (0.13, 0.16), 0.1
 BASKET_HALF, BASKET_HEIGHT = (0.2, 0.2), 0.25
 DRAWER_HALF, DRAWER_HEIGHT, DRAWER_TRAVEL = (0.1, 0.12), 0.08, 0.2
+DRAWER_RGBA = (0.1, 0.08, 0.07, 1.0)
 
 
 def build(config: SceneConfig) -> mujoco.MjModel:
@@ -154,7 +155,10 @@ def build(config: SceneConfig) -> mujoco.MjModel:
         j.range, j.limited = [0, DRAWER_TRAVEL], mujoco.mjtLimited.mjLIMITED_TRUE
         j.damping = [20.0, 0, 0]
         drawer.mass, drawer.inertia = 1.0, [0.01] * 3
-        _container(drawer, "drawer", DRAWER_HALF, DRAWER_HEIGHT)
+        # Dark wood against the grey cabinet top: at 32 px the open drawer is then a dark patch beside
+        # the top (the mean pixel change of opening 1.2 -> 5.9 levels of 255 in the base camera); no item
+        # colour is this dark.
+        _container(drawer, "drawer", DRAWER_HALF, DRAWER_HEIGHT, rgba=DRAWER_RGBA)
         _box(drawer, "drawer_handle", (0.015, 0.04, 0.012), (-hx - 0.03, 0, DRAWER_HEIGHT * 0.6), bits={})
         drawer.add_site(name="handle", pos=[-hx - 0.03, 0, DRAWER_HEIGHT * 0.6])
         a = spec.add_actuator(name="drawer_servo", target="drawer_slide", trntype=mujoco.mjtTrn.mjTRN_JOINT)

@@ -257,14 +257,16 @@ def test_drawer_and_item_are_in_the_base_cameras_view_and_opening_shows():
     """The Panda's base camera was framed on the counter slots and the sink only: the cabinet, its
     handle and the open drawer lay outside the picture, and opening the drawer changed no pixel of it
     (session 18), so nothing but the robot state could tell where the handle was or whether the drawer
-    had opened. With a drawer the camera now frames the slots and the cabinet."""
+    had opened. With a drawer the camera now frames the slots and the cabinet, and the drawer is dark
+    wood, so opening it makes a dark patch beside the cabinet's grey top."""
     import copy
 
     import mujoco
 
     from embodiments.sim import scene
 
-    t = household.make("items_in_drawer", split="eval", image_size=32)
+    # The presets' fixed palette (a random one tints the drawer as well).
+    t = household.make("items_in_drawer", split="eval", image_size=32, palette="fixed")
     cid = t.cams["base_0_rgb"]
     half = np.tan(np.deg2rad(t.mj_model.cam_fovy[cid]) / 2)
     st = host.HostSim(t).reset(jax.random.split(jax.random.key(5), 8))
@@ -288,3 +290,7 @@ def test_drawer_and_item_are_in_the_base_cameras_view_and_opening_shows():
     a, b = (np.asarray(images(s)["base_0_rgb"]) for s in (st, st_open))
     changed = (np.abs(a - b).max(-1) > 0.08).sum((1, 2))  # > 10 of 255 levels, in [-1, 1]
     assert changed.min() >= 16, changed  # of 1 024 pixels; the sink's framing: 0
+    # ... and by enough to see at 32 px: the dark drawer against the grey cabinet top (session 19; the
+    # grey drawer's opening moved the mean pixel by ~1.2 of 255 levels, this one by ~6).
+    mean_change = np.abs(a - b).mean((1, 2, 3)) * 127.5
+    assert mean_change.min() > 3.0, mean_change
