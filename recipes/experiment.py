@@ -18,6 +18,7 @@ resumes from its last checkpoint), all under one run directory:
 
 Variants (``--compare``): ``pi0``, ``pi0-fast+flow``, ``implicit-HL`` (the π0.5 model, no subtask
 decoded), ``no-HL`` (trained without HL, flat inference), ``no-WD``, ``no-ME``, ``no-CE``, ``no-ME-CE``,
+``expert-HL`` (the π0.5 model's low level under the scripted expert's subtasks: the paper's human HL),
 ``expert`` (the scripted expert, an upper bound); ``pi05`` and ``random`` always run.
 """
 
@@ -41,7 +42,7 @@ class Variant:
     name: str
     train: tuple[str, ...] = ()  # stage names of `recipes.stages`, run in order; () for no training
     train_id: str | None = None  # share the trained model of another variant
-    inference: str = "hierarchical"  # hierarchical | flat | random | expert
+    inference: str = "hierarchical"  # hierarchical | flat | expert_hl | random | expert
     drop: tuple[str, ...] = ()  # kinds removed from every stage
 
 
@@ -60,6 +61,7 @@ VARIANTS = {
         Variant(name="pi0", train=("pi0",), inference="flat"),
         Variant(name="pi0-fast+flow", train=("pi0-fast+flow",), inference="flat"),
         _pi05("implicit-HL", inference="flat", train_id="pi05"),
+        _pi05("expert-HL", inference="expert_hl", train_id="pi05"),
         _pi05("no-HL", drop=("HL",), inference="flat"),
         _pi05("no-WD", drop=("WD",)),
         _pi05("no-ME", drop=("ME",)),

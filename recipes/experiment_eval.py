@@ -7,7 +7,11 @@ embodiment's stats, writes the prompt through the prompt layout and runs one of 
   with the expert attending to the prompt and the decoded subtask (one KV cache);
 - ``flat``: `pi05.sample_actions` on the action prompt with the task (what "implicit HL" and "no HL"
   use: the model may have learnt subtasks in training, but none is decoded at test time);
-- ``flat`` without the state in the prompt for π0 (its state is a vector in the expert).
+- ``flat`` without the state in the prompt for π0 (its state is a vector in the expert);
+- ``expert_hl``: the scripted expert's subtask for the current sim state (`obs["sim"]`) stands in for
+  the decoded one, and `pi05.sample_actions` samples the chunk with the expert attending to the prompt
+  and that subtask, as after `pi05.infer`'s decoding: the low level alone, under a perfect high level
+  (the paper's "human HL" evaluation, with the scripted expert as the human).
 
 Chunks are un-normalised, made absolute (`experiment_data.to_absolute`) and their first ``execute``
 steps run open loop. Per task the evaluator (`recipes.evaluate`) gives per-episode rubric points;
@@ -69,6 +73,9 @@ def _flat_rtc(model, obs, key, prev, delay, overlap, beta, dim_mask, steps: int)
     )
 
 
+MODES = ("hierarchical", "flat", "expert_hl")
+
+
 class VLAPolicy:
     """A trained VLA as a `recipes.evaluate` policy for one task (host backend: prompts are strings)."""
 
@@ -87,8 +94,8 @@ class VLAPolicy:
     ):
         """`chunk`: actions returned per call (default `preset.execute`; the whole horizon for
         `recipes.latency.DelayedPolicy`); `beta`: the RTC guidance clip when a call passes `prev`."""
-        if mode not in ("hierarchical", "flat"):
-            raise ValueError(f"VLAPolicy.mode: expected 'hierarchical' or 'flat', got {mode!r}")
+        if mode not in MODES:
+            raise ValueError(f"VLAPolicy.mode: expected one of {MODES}, got {mode!r}")
         horizon = model.config.action_horizon
         self.chunk = preset.execute if chunk is None else chunk
         if not 1 <= self.chunk <= horizon:
@@ -105,8 +112,27 @@ class VLAPolicy:
         self.subtasks: list[list[str]] = []  # per call: the decoded subtask of every episode
         self.prompts: list[list[str]] = []  # per call: every episode's prompt
         self.places: list[list[str]] = []  # per call, with `subtask_where`: where the named item is
+        self._expert = self._item_xy = None
 
-    def observation(self, images: dict, state: np.ndarray, prompts: list[str]):
+    def _expert_subtasks(self, sim) -> list[str]:
+        """`expert_hl`: the scripted expert's subtask text for every episode of the sim state."""
+        from embodiments.sim import experts
+        from recipes.experiment_control import control_of
+
+        if self._expert is None:
+            self._expert = jax.jit(
+                jax.vmap(experts.expert(self.task, cartesian=control_of(self.task) == "ee"))
+            )
+        if self._item_xy is None:  # the first call: where each item starts (what a pick subtask names)
+            self._item_xy = np.asarray(sim.data.xpos)[:, self.task.item_body, :2]
+        _, kind, item = jax.tree.map(np.asarray, self._expert(sim))
+        out = []
+        for i in range(kind.shape[0]):
+            lay = jax.tree.map(lambda x, i=i: np.asarray(x[i]), sim.layout)
+            out.append(experts.subtask_text(self.task, kind[i], item[i], lay, self._item_xy[i, item[i]]))
+        return out
+
+    def observation(self, images: dict, state: np.ndarray, prompts: list[str], subtasks=None):
         from pi05 import Observation
         from pi05.data.transforms import quantile_normalize
         from pi05.prompt import batch
@@ -116,6 +142,11 @@ class VLAPolicy:
         text = [None if not self.state_in_prompt else s[i] for i in range(len(prompts))]
         if self.mode == "hierarchical":
             toks = [self.layout.subtask(p, state=t) for p, t in zip(prompts, text, strict=True)]
+        elif self.mode == "expert_hl":  # the subtask as the text the expert attends to (`infer`'s layout)
+            toks = [
+                self.layout.subtask(p, subtask=u, state=t)
+                for p, u, t in zip(prompts, subtasks, text, strict=True)
+            ]
         else:
             toks = [self.layout.action(p, state=t) for p, t in zip(prompts, text, strict=True)]
         tb = batch(toks)
@@ -156,7 +187,16 @@ class VLAPolicy:
             sim = obs["sim"]
             xy = np.asarray(sim.data.xpos)[:, self.task.item_body, :2]
             self.places.append([where_words(xy[i, int(t)]) for i, t in enumerate(np.asarray(sim.target))])
-        o = self.observation({k: np.asarray(v) for k, v in obs["images"].items()}, state, list(obs["prompt"]))
+        subtasks = None
+        if self.mode == "expert_hl":
+            if "sim" not in obs:
+                raise ValueError(
+                    "VLAPolicy(mode='expert_hl'): the observation needs 'sim' (the expert's state)"
+                )
+            subtasks = self._expert_subtasks(obs["sim"])
+            self.subtasks.append(subtasks)
+        images = {k: np.asarray(v) for k, v in obs["images"].items()}
+        o = self.observation(images, state, list(obs["prompt"]), subtasks)
         p = self.preset
         if prev is not None:
             mp = jnp.asarray(self.model_chunk(np.asarray(prev), state))
@@ -179,7 +219,7 @@ class VLAPolicy:
                 for row, n in zip(sub, lengths, strict=True)
             ]
             self.subtasks.append([text.decode(i) for i in ids])
-        elif prev is None:
+        elif prev is None:  # flat, or expert_hl (its subtask is in the prefix)
             actions = _flat(self.model, o, key, p.flow_steps)
         else:
             actions = _flat_rtc(self.model, o, key, *rtc_args, p.flow_steps)

@@ -37,7 +37,7 @@ def short_run(tmp_path_factory):
         batch_size=4,
     )
     out = tmp_path_factory.mktemp("run")
-    return p, out, experiment.run(p, out, ("implicit-HL",), progress=False, video=False)
+    return p, out, experiment.run(p, out, ("implicit-HL", "expert-HL"), progress=False, video=False)
 
 
 def test_main_job_writes_every_stage(short_run):
@@ -51,6 +51,7 @@ def test_main_job_writes_every_stage(short_run):
         "eval/pi05.json",
         "eval/random.json",
         "eval/implicit-HL.json",
+        "eval/expert-HL.json",
         "report.md",
         "figures/comparison.png",
     ):
@@ -80,7 +81,7 @@ def test_main_job_writes_every_stage(short_run):
     assert tw_by_name["HL-dishes_in_sink"] == 1.0 and tw_by_name["WD-laundry_in_basket"] == 0.5  # WD unscaled
     # only frames whose whole chunk was recorded: 3 per opening
     assert len(by_name["ME-dishes_in_sink-open"].dataset.inner) == 2 * 3
-    assert set(res["results"]) == {"pi05", "random", "implicit-HL"}
+    assert set(res["results"]) == {"pi05", "random", "implicit-HL", "expert-HL"}
     s = res["results"]["pi05"]["dishes_in_sink"]
     assert s["n"] == 2 and 0.0 <= s["progress"] <= 1.0 and len(s["progress_per_episode"]) == 2
     report = (out / "report.md").read_text()
@@ -163,6 +164,40 @@ def test_policy_model_chunk_inverts_the_output_path(short_run):
         experiment_eval.VLAPolicy(
             model, layout, stats, task, mode="flat", state_in_prompt=True, preset=p, chunk=99
         )
+
+
+def test_expert_hl_policy_conditions_the_low_level_on_the_experts_subtask(short_run):
+    """`expert_hl`: the subtask comes from the scripted expert's state machine, and the chunk is
+    sampled with the expert attending to it (another subtask, other actions)."""
+    import jax
+
+    from embodiments.sim import experts, host
+    from recipes import experiment_latency
+
+    p, out, _ = short_run
+    _, model, layout, stats = experiment_latency.load_run(out)
+    task = p.make_task("dishes_in_sink", split=p.eval_split)
+    sim = host.HostSim(task)
+    state = sim.reset(jax.random.split(jax.random.key(3), 2))
+    obs = {**jax.jit(task.observe_batch)(state), "prompt": ["put the items in the sink"] * 2, "sim": state}
+    pol = experiment_eval.VLAPolicy(
+        model, layout, stats, task, mode="expert_hl", state_in_prompt=False, preset=p
+    )
+    chunk = pol(obs, jax.random.key(0))
+    assert chunk.shape == (2, p.execute, task.action_dim) and np.isfinite(chunk).all()
+    _, kind, item = jax.vmap(experts.expert(task, cartesian=True))(state)
+    want = []
+    for i in range(2):
+        lay = jax.tree.map(lambda x, i=i: np.asarray(x[i]), state.layout)
+        want.append(experts.subtask_text(task, int(kind[i]), int(item[i]), lay))
+    assert pol.subtasks == [want] and all(w.startswith("pick up the") for w in want)
+    # The same call with another subtask in the prefix gives another chunk: the expert reads it.
+    pol._expert_subtasks = lambda sim: ["close the drawer"] * 2
+    assert not np.allclose(pol(obs, jax.random.key(0)), chunk)
+    with pytest.raises(ValueError, match="needs 'sim'"):
+        pol({k: v for k, v in obs.items() if k != "sim"}, jax.random.key(0))
+    with pytest.raises(ValueError, match=r"VLAPolicy\.mode"):
+        experiment_eval.VLAPolicy(model, layout, stats, task, mode="oracle", state_in_prompt=False, preset=p)
 
 
 def test_subtask_names_prompt_item():
