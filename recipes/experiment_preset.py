@@ -292,10 +292,22 @@ PRESETS = {
         # 512 more scenes per Panda task recorded through the approach and grasp only, and fixture
         # colours fixed (items, layout and light still vary), see README "main job".
         palette="fixed",
-        # ... and 256 laundry scenes recorded through the drive and the pick (64 control steps).
-        openings={"dishes_in_sink": 512, "language_following": 512, "laundry_in_basket": 256},
-        task_opening_steps={"laundry_in_basket": 64},
+        # ... and 256 laundry scenes recorded through the drive and the pick (64 control steps), and 128
+        # drawer scenes through the opening (40 steps; session 19: the drawer's first runs above random
+        # since session 15, with the cabinet fixed below).
+        openings={
+            "dishes_in_sink": 512,
+            "language_following": 512,
+            "laundry_in_basket": 256,
+            "items_in_drawer": 128,
+        },
+        task_opening_steps={"laundry_in_basket": 64, "items_in_drawer": 40},
         opening_share=2.0,
+        # The cabinet at the centre of its range in every scene (items, colours and light still vary):
+        # the closed drawer's handle is hidden behind the cabinet's top from the base camera, and with
+        # the scripted expert's subtasks the low level opened the drawer only with the cabinet fixed
+        # (README "main job", session 19).
+        fixed_fixtures=("cabinet",),
         # 4 px patches (session 17's default; 8 px before): an 8 px patch spans ~24 cm of the scene, room
         # for more than one item, and with it the low level picked the named item no more often than
         # chance; with 4 px it does in most picks (README "main job", sessions 16-17). The 2.3x
@@ -311,9 +323,10 @@ PRESETS = {
         # (the drawer 0.01 ± 0.02), with it three (0.00): README "main job", session 18.
         proprio_tasks=(),
         weights={"ME": 4.0, "MM": 0.25, "CE": 0.25, "WD": 0.25, "VI": 0.25},
-        # The drawer's sources (CE in pre-training, its HL frames in post-training) at 4x their kinds'
-        # weight (3 % -> ~9 % of post-training), the laundry's at 2x (with its openings: ~19 %).
-        task_weights={"items_in_drawer": 4.0, "laundry_in_basket": 2.0},
+        # The drawer's sources (CE in pre-training, its HL frames in post-training, openings included) at
+        # 2x their kinds' weight (~13 % of post-training; 4x with the openings: 24 %, and dishes and
+        # language following fell to 0, session 19), the laundry's at 2x (with its openings: ~19 %).
+        task_weights={"items_in_drawer": 2.0, "laundry_in_basket": 2.0},
         eval_episodes=32,
         execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
         # Unrolled layers and 72 tokens: the CPU step is 1.6x faster than scanned at 96, and the time

@@ -9,6 +9,8 @@ It prints the mean absolute error of the first two actions per action dim next t
 predicting the mean chunk of those frames (in the same units: joint dims chunk-relative). A model whose
 error is near the mean chunk's has not learnt the task even on its training data (a data / weight /
 capacity problem); one that fits its training frames but fails on unseen scenes does not generalise.
+It also prints, per subtask kind, how often the decoded subtask is the frame's label and what the high
+level says instead.
 
 Rollout (`--rollout TASK`): unseen scenes (the report's split and seed), printing every 20 control
 steps the distance from the robot to what it should reach first (the TIAGo's base to the laundry item,
@@ -18,6 +20,7 @@ the Panda's hand to the drawer handle), and the decoded subtasks.
 from __future__ import annotations
 
 import argparse
+import collections
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +68,7 @@ def fit(run: Path, every: int, episodes: int, batch: int = 32) -> None:
                 truth.append(chunk_actions(ep.actions, t, p.action_horizon)[0])
                 labels.append((ep.subtasks or [""] * ep.length)[t])
         st, gt = np.stack(states).astype(np.float32), np.stack(truth).astype(np.float32)
-        pred, hits = [], 0
+        pred, decoded = [], []
         for s in range(0, len(st), batch):
             n = min(batch, len(st) - s)
             pad = lambda x, n=n: np.concatenate([x, np.repeat(x[-1:], batch - n, 0)])  # one compiled shape
@@ -75,12 +78,25 @@ def fit(run: Path, every: int, episodes: int, batch: int = 32) -> None:
                 "prompt": prompts[s : s + n] + [prompts[s + n - 1]] * (batch - n),
             }
             pred.append(np.asarray(pol(obs, jax.random.key(s)))[:n])
-            hits += sum(d.strip() == g for d, g in zip(pol.subtasks[-1][:n], labels[s : s + n], strict=True))
+            decoded += [d.strip() for d in pol.subtasks[-1][:n]]
         err = np.abs(np.concatenate(pred) - gt)[:, :2].mean((0, 1))
         rel = gt.copy()
         rel[..., pol.rel] -= st[:, None, pol.rel]
         base = np.abs(rel - rel.mean(0, keepdims=True))[:, :2].mean((0, 1))
+        hits = sum(d == g for d, g in zip(decoded, labels, strict=True))
         print(f"{name}: {len(st)} frames, decoded subtask = label in {hits}")
+        # Per subtask kind (the label's first words: "pick up", "put", "open the drawer", ...): how
+        # often the high level decodes the label, and what it says instead.
+        kind = lambda text: (
+            text if "drawer" in text and not text.startswith("put") else " ".join(text.split()[:2])
+        )
+        for k in sorted({kind(g) for g in labels}):
+            pairs = [(g, d) for g, d in zip(labels, decoded, strict=True) if kind(g) == k]
+            wrong = collections.Counter(kind(d) for g, d in pairs if d != g)
+            right = sum(g == d for g, d in pairs)
+            print(
+                f"  {k!r}: {right}/{len(pairs)} decoded as labelled; otherwise {dict(wrong.most_common(3))}"
+            )
         print(f"  |model - demo| per dim: {err}")
         print(f"  |mean chunk - demo|:    {base}")
 

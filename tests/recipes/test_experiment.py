@@ -339,6 +339,7 @@ def test_preset_overrides_by_name():
     )
     tiny = experiment.preset("tiny")
     assert (tiny.model.patch_size, tiny.posttrain_steps, tiny.proprio_tasks) == (4, 2700, ())
+    assert tiny.fixed_fixtures == ("cabinet",) and tiny.openings["items_in_drawer"] == 128
     assert p.model.patch_size == 8 and p.model.width == tiny.model.width
     assert p.posttrain_steps == 3600 and p.task_weights == {"items_in_drawer": 6}
     assert p.proprio_tasks == ("items_in_drawer",) and p.name == "tiny"
