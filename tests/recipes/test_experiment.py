@@ -11,6 +11,9 @@ import pytest
 from recipes import experiment, experiment_data, experiment_eval
 
 
+COMPARE = ("implicit-HL", "expert-HL")  # the shortened job's variants besides pi05 and random
+
+
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     """Two embodiments (Panda ME, TIAGo MM), 2 demos each, 2 + 2 training steps, 2 unseen scenes."""
@@ -37,7 +40,7 @@ def short_run(tmp_path_factory):
         batch_size=4,
     )
     out = tmp_path_factory.mktemp("run")
-    return p, out, experiment.run(p, out, ("implicit-HL", "expert-HL"), progress=False, video=False)
+    return p, out, experiment.run(p, out, COMPARE, progress=False, video=False)
 
 
 def test_main_job_writes_every_stage(short_run):
@@ -96,7 +99,7 @@ def test_main_job_resumes_without_redoing_stages(short_run):
     p, out, res = short_run
     before = json.loads((out / "timings.json").read_text())
     mtime = (out / "train/pi05/posttrain/model.eqx").stat().st_mtime
-    again = experiment.run(p, out, ("implicit-HL",), progress=False, video=False)
+    again = experiment.run(p, out, COMPARE, progress=False, video=False)
     assert again["results"] == json.loads(json.dumps(res["results"]))  # read back from eval/*.json
     assert json.loads((out / "timings.json").read_text()) == before
     assert (out / "train/pi05/posttrain/model.eqx").stat().st_mtime == mtime
