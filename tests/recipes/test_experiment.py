@@ -10,7 +10,6 @@ import pytest
 
 from recipes import experiment, experiment_data, experiment_eval
 
-
 COMPARE = ("implicit-HL", "expert-HL")  # the shortened job's variants besides pi05 and random
 
 
