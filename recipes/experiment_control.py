@@ -145,12 +145,10 @@ def generate_demos(
     """`n` scripted-expert episodes (numpy dicts as `embodiments.sim.demos.generate`) in the task's
     control mode, and the initial states. `random_target` (default: for `language_following` on the
     train split) names a uniformly random item instead of the farthest."""
-    cartesian = control_of(task) == "ee"
     if random_target is None:
         random_target = task.config.name == "language_following" and task.config.split == "train"
     target = np.random.default_rng(seed).integers(0, task.n_items, n) if random_target else None
-    expert = experts.expert(task, cartesian=cartesian)
-    return demos.rollout(task, n, seed=seed, expert=expert, target=target)
+    return demos.rollout(task, n, seed=seed, expert=task_expert(task), target=target)
 
 
 def random_policy(task: Task, horizon: int = 1):
@@ -174,10 +172,15 @@ def random_policy(task: Task, horizon: int = 1):
     return evaluate.blind(policy)
 
 
+def task_expert(task: Task):
+    """The scripted expert in the task's control mode: `state -> (action, subtask kind, item)`."""
+    return experts.expert(task, cartesian=control_of(task) == "ee")
+
+
 def expert_policy(task: Task):
     """The scripted expert (privileged state) as a policy in the task's control mode, chunk length 1."""
     from recipes import evaluate
 
-    ex = experts.expert(task, cartesian=control_of(task) == "ee")
+    ex = task_expert(task)
     fn = jax.jit(lambda state: jax.vmap(ex)(state)[0][:, None, :])
     return evaluate.blind(lambda obs, key: fn(obs["sim"]))

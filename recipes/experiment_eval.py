@@ -117,12 +117,10 @@ class VLAPolicy:
     def _expert_subtasks(self, sim) -> list[str]:
         """`expert_hl`: the scripted expert's subtask text for every episode of the sim state."""
         from embodiments.sim import experts
-        from recipes.experiment_control import control_of
+        from recipes.experiment_control import task_expert
 
         if self._expert is None:
-            self._expert = jax.jit(
-                jax.vmap(experts.expert(self.task, cartesian=control_of(self.task) == "ee"))
-            )
+            self._expert = jax.jit(jax.vmap(task_expert(self.task)))
         if self._item_xy is None:  # the first call: where each item starts (what a pick subtask names)
             self._item_xy = np.asarray(sim.data.xpos)[:, self.task.item_body, :2]
         _, kind, item = jax.tree.map(np.asarray, self._expert(sim))

@@ -147,12 +147,9 @@ class Preset:
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
         if bad_os:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
-        from embodiments.sim.tasks import FIXTURE_RANGES
+        from embodiments.sim.tasks import check_fixture_names
 
-        bad_ff = sorted(set(self.fixed_fixtures) - set(FIXTURE_RANGES))
-        if bad_ff:
-            known = sorted(FIXTURE_RANGES)
-            raise ValueError(f"Preset.fixed_fixtures: expected names among {known}, got {bad_ff}")
+        check_fixture_names(self.fixed_fixtures, "Preset.fixed_fixtures")
         if self.control not in ("ee", "joint"):
             raise ValueError(f"Preset.control: expected 'ee' or 'joint', got {self.control!r}")
         mobile = "MM" in kinds.values()

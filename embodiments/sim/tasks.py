@@ -35,6 +35,13 @@ CPU_OBSERVE_GROUP = 4
 FIXTURE_RANGES = {"sink": ((0.5, 0.6), (-0.42, -0.33)), "cabinet": ((0.55, 0.65), (0.33, 0.42))}
 
 
+def check_fixture_names(names, field: str) -> None:
+    """Raises a ValueError naming `field` when `names` holds a fixture without a `FIXTURE_RANGES` entry."""
+    bad = sorted(set(names) - set(FIXTURE_RANGES))
+    if bad:
+        raise ValueError(f"{field}: expected names among {sorted(FIXTURE_RANGES)}, got {bad}")
+
+
 def lenient(fn):
     """MJX is not written for strict dtype / rank promotion (which our tests switch on)."""
 
@@ -84,11 +91,7 @@ class TaskConfig:
     def __post_init__(self):
         if self.palette not in ("random", "fixed"):
             raise ValueError(f"TaskConfig.palette: expected 'random' or 'fixed', got {self.palette!r}")
-        bad = sorted(set(self.fixed_fixtures) - set(FIXTURE_RANGES))
-        if bad:
-            raise ValueError(
-                f"TaskConfig.fixed_fixtures: expected names among {sorted(FIXTURE_RANGES)}, got {bad}"
-            )
+        check_fixture_names(self.fixed_fixtures, "TaskConfig.fixed_fixtures")
         if self.split not in scene.SPLITS:
             raise ValueError(f"TaskConfig.split: expected one of {sorted(scene.SPLITS)}, got {self.split!r}")
         if self.horizon < 1:
