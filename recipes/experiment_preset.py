@@ -61,6 +61,10 @@ class Preset:
     # the red cup back left", `TaskConfig.subtask_where`): the high level then grounds the named item
     # as text, trained by cross-entropy on HL and WD, and the low level goes to a named place.
     subtask_where: tuple[str, ...] = ()
+    # Tasks whose scenes give every item a different colour (`TaskConfig.distinct_colours`), training
+    # and evaluation alike: the prompt's colour then names one item, where a 2-3 px shape at 32 px
+    # cannot (README "main job": scripts/probe_vision.py found a named item only with distinct colours).
+    distinct_colours: tuple[str, ...] = ()
     opening_steps: int = 30
     # Per-task override of `opening_steps` (the TIAGo's laundry pick ends ~60-100 steps in: its drive
     # to the item alone takes 24-44).
@@ -138,7 +142,14 @@ class Preset:
         bad_tw = {t: w for t, w in self.task_weights.items() if not w > 0}
         if bad_tw:
             raise ValueError(f"Preset.task_weights: expected factors > 0, got {bad_tw}")
-        for field in ("openings", "wd_scenes", "task_weights", "task_opening_steps", "proprio_tasks"):
+        for field in (
+            "openings",
+            "wd_scenes",
+            "task_weights",
+            "task_opening_steps",
+            "proprio_tasks",
+            "distinct_colours",
+        ):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
                 raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
@@ -178,6 +189,7 @@ class Preset:
         d["subtask_where"] = tuple(d.get("subtask_where", ()))
         d["proprio_tasks"] = tuple(d.get("proprio_tasks", ()))
         d["fixed_fixtures"] = tuple(d.get("fixed_fixtures", ()))
+        d["distinct_colours"] = tuple(d.get("distinct_colours", ()))
         if "model" in d:
             d["model"] = ModelSize(**d["model"])
         return cls(**d)
@@ -209,6 +221,7 @@ class Preset:
             palette=self.palette,
             fixed_fixtures=self.fixed_fixtures,
             subtask_where=name in self.subtask_where,
+            distinct_colours=name in self.distinct_colours,
             wrist_camera=self.wrist_camera,
             **({"start_jitter": self.start_jitter} if self.start_jitter and kind in ("ME", "CE") else {}),
             **overrides,

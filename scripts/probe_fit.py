@@ -14,7 +14,8 @@ level says instead.
 
 Rollout (`--rollout TASK`): unseen scenes (the report's split and seed), printing every 20 control
 steps the distance from the robot to what it should reach first (the TIAGo's base to the laundry item,
-the Panda's hand to the drawer handle), and the decoded subtasks.
+the Panda's hand to the drawer handle or, in `language_following`, to the named item), and the decoded
+subtasks.
 """
 
 from __future__ import annotations
@@ -139,10 +140,16 @@ def rollout(run: Path, name: str, steps: int, scenes: int) -> None:
                 )
             else:
                 item = np.asarray(d.xpos)[:, task.item_body]
-                dist = np.linalg.norm(item - np.asarray(d.site_xpos)[:, task.site][:, None], axis=-1).min(-1)
-                what = "hand-nearest item"
+                per_item = np.linalg.norm(item - np.asarray(d.site_xpos)[:, task.site][:, None], axis=-1)
+                dist, what = per_item.min(-1), "hand-nearest item"
+                if name == "language_following":  # the named item, and whether it is the nearest one
+                    tgt = np.asarray(target)
+                    dist = per_item[np.arange(scenes), tgt]
+                    what = f"hand-named item (nearest is named: {(per_item.argmin(-1) == tgt).astype(int)})"
             print(f"step {(c + 1) * p.execute:4d} {what} (m): {dist}  subtasks: {pol.subtasks[-1][:3]}")
     print("picked:", np.asarray(state.picked).any(-1), "opened:", np.asarray(state.opened))
+    if name == "language_following":
+        print("first pick is the named item:", np.asarray(state.first_picked) == np.asarray(target))
 
 
 def main() -> None:

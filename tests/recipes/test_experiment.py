@@ -352,9 +352,27 @@ def test_preset_overrides_by_name():
         ("posttrain_steps", "expected field=value"),
         ("model.patch_size=5", "patch_size"),  # the preset's own check: 32 px in 5 px patches
         ('fixed_fixtures=["sofa"]', r"Preset\.fixed_fixtures"),
+        ('distinct_colours=["laundry"]', r"Preset\.distinct_colours"),
     ]:
         with pytest.raises(ValueError, match=match):
             experiment.preset("tiny").overridden([bad])
+
+
+def test_distinct_colours_give_every_item_of_the_named_tasks_its_own_colour():
+    import jax
+    import numpy as np
+
+    p = experiment.preset("tiny").overridden(['distinct_colours=["language_following"]'])
+    assert p.distinct_colours == ("language_following",)
+    assert experiment.Preset.from_dict(dataclasses.asdict(p)).distinct_colours == p.distinct_colours
+    keys = jax.random.split(jax.random.key(0), 32)
+    for preset, distinct in ((p, True), (experiment.preset("tiny"), False)):
+        task = preset.make_task("language_following", split="eval")
+        assert task.config.distinct_colours == distinct
+        cols = np.asarray(jax.vmap(lambda k: task.initial(k)[0].item_colour)(keys))
+        repeats = sum(len(set(row)) < len(row) for row in cols.tolist())
+        assert (repeats == 0) if distinct else (repeats > 0)
+    assert not p.make_task("dishes_in_sink").config.distinct_colours
 
 
 def test_presets_build_their_models():
