@@ -140,15 +140,29 @@ def relative_dims(action_dim: int, holonomic: bool, control: str = "joint") -> n
 
 
 def generate_demos(
-    task: Task, n: int, *, seed: int, random_target: bool | None = None
+    task: Task, n: int, *, seed: int, random_target: bool | None = None, target_repeats: int = 1
 ) -> tuple[list[dict], State]:
     """`n` scripted-expert episodes (numpy dicts as `embodiments.sim.demos.generate`) in the task's
     control mode, and the initial states. `random_target` (default: for `language_following` on the
-    train split) names a uniformly random item instead of the farthest."""
+    train split) names a uniformly random item instead of the farthest. `target_repeats` (random
+    targets only) records each of `n` scenes that many times, each naming a different item: the same
+    pixels then call for different actions, and only the prompt tells them apart (`n * target_repeats`
+    episodes)."""
     if random_target is None:
         random_target = task.config.name == "language_following" and task.config.split == "train"
-    target = np.random.default_rng(seed).integers(0, task.n_items, n) if random_target else None
-    return demos.rollout(task, n, seed=seed, expert=task_expert(task), target=target)
+    if target_repeats != 1 and not (random_target and 1 <= target_repeats <= task.n_items):
+        raise ValueError(
+            f"generate_demos target_repeats: expected 1, or 1-{task.n_items} (the scene's items) with random "
+            f"targets, got {target_repeats} (random_target={random_target})"
+        )
+    rng, target = np.random.default_rng(seed), None
+    if random_target and target_repeats == 1:
+        target = rng.integers(0, task.n_items, n)
+    elif random_target:  # one scene's repeats name distinct items: a permutation's first few
+        target = np.concatenate([rng.permutation(task.n_items)[:target_repeats] for _ in range(n)])
+    return demos.rollout(
+        task, n * target_repeats, seed=seed, expert=task_expert(task), target=target, scene_repeats=target_repeats
+    )
 
 
 def random_policy(task: Task, horizon: int = 1):

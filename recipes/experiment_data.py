@@ -208,14 +208,17 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
         task = preset.make_task(task_name)
         seed = preset.seed * 1000 + household.names().index(task_name)
         n = preset.demos_for(task_name)
-        eps, initial = experiment_control.generate_demos(task, n, seed=seed)
+        repeats = preset.target_repeats.get(task_name, 1)
+        eps, initial = experiment_control.generate_demos(task, n, seed=seed, target_repeats=repeats)
         episodes, vi, web = _record(task, eps, initial, preset, task_name)
         n_open = preset.openings.get(task_name, 0)
         if n_open:
             # Different seed, so different scenes; long enough for a full chunk at each kept frame.
             horizon = preset.opening_steps_for(task_name) + preset.action_horizon
             t_open = preset.make_task(task_name, horizon=horizon)
-            o_eps, o_init = experiment_control.generate_demos(t_open, n_open, seed=seed + 500)
+            o_eps, o_init = experiment_control.generate_demos(
+                t_open, n_open, seed=seed + 500, target_repeats=repeats
+            )
             openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", full=False)
             write_episodes(data_dir / f"{kind}-{task_name}-open", openings)
             web += o_web

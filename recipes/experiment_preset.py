@@ -65,6 +65,11 @@ class Preset:
     # and evaluation alike: the prompt's colour then names one item, where a 2-3 px shape at 32 px
     # cannot (README "main job": scripts/probe_vision.py found a named item only with distinct colours).
     distinct_colours: tuple[str, ...] = ()
+    # Per task whose training prompts name a random item (`language_following`): each demo and opening
+    # scene is recorded this many times, each naming a different item
+    # (`experiment_control.generate_demos`), so the same pixels call for different actions and only
+    # the prompt tells them apart.
+    target_repeats: dict[str, int] = dataclasses.field(default_factory=dict)
     opening_steps: int = 30
     # Per-task override of `opening_steps` (the TIAGo's laundry pick ends ~60-100 steps in: its drive
     # to the item alone takes 24-44).
@@ -149,6 +154,7 @@ class Preset:
             "task_opening_steps",
             "proprio_tasks",
             "distinct_colours",
+            "target_repeats",
         ):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
@@ -158,6 +164,12 @@ class Preset:
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
         if bad_os:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
+        bad_tr = {t: r for t, r in self.target_repeats.items() if t != "language_following" or r not in range(1, 6)}
+        if bad_tr:
+            raise ValueError(
+                "Preset.target_repeats: expected language_following (the task whose prompts name one of its 5 "
+                f"items) with 1-5 repeats, got {bad_tr}"
+            )
         from embodiments.sim.tasks import check_fixture_names
 
         check_fixture_names(self.fixed_fixtures, "Preset.fixed_fixtures")

@@ -32,19 +32,25 @@ def rollout(
     seed: int,
     expert: Callable[[State], tuple[Array, Array, Array]],
     target: np.ndarray | None = None,
+    scene_repeats: int = 1,
 ) -> tuple[list[dict], State]:
     """`n` episodes of `expert` (one state -> action, subtask kind, item) and the initial states.
 
     The expert is a parameter because callers act in different control modes (the main job's
     end-effector Panda acts in grasp-site targets); `target` [n] replaces the named item of each
-    scene (the main job names a random one in its `language_following` demos).
+    scene (the main job names a random one in its `language_following` demos). `scene_repeats` records
+    each of `n // scene_repeats` scenes that many times in a row (episodes `r * i ... r * i + r - 1`
+    share one layout and start), e.g. each naming a different item through `target`.
     Each episode: `images` {camera: uint8 [T, H, W, 3]}, `state` [T, S], `actions` [T, A], `prompt`,
     `subtask` (T strings), `embodiment`, `points`, `max_points`, `success`.
     """
     sim = host.HostSim(task)
     act = jax.jit(jax.vmap(expert))
     observe = jax.jit(task.observe_batch)
-    state = sim.reset(jax.random.split(jax.random.key(seed), n))
+    if scene_repeats < 1 or n % scene_repeats:
+        raise ValueError(f"rollout scene_repeats: expected an integer >= 1 dividing n={n}, got {scene_repeats}")
+    keys = jax.random.split(jax.random.key(seed), n // scene_repeats)
+    state = sim.reset(jax.numpy.repeat(keys, scene_repeats, axis=0))
     if target is not None:
         if target.shape != (n,):
             raise ValueError(f"rollout target: expected shape ({n},), got {target.shape}")

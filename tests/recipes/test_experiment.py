@@ -337,6 +337,7 @@ def test_preset_overrides_by_name():
             'task_weights={"items_in_drawer": 6}',
             'proprio_tasks=["items_in_drawer"]',
             'fixed_fixtures=["sink"]',
+            'target_repeats={"language_following": 2}',
         ]
     )
     tiny = experiment.preset("tiny")
@@ -346,6 +347,7 @@ def test_preset_overrides_by_name():
     assert p.posttrain_steps == 3600 and p.task_weights == {"items_in_drawer": 6}
     assert p.proprio_tasks == ("items_in_drawer",) and p.name == "tiny"
     assert p.fixed_fixtures == ("sink",) and p.make_task("dishes_in_sink").config.fixed_fixtures == ("sink",)
+    assert p.target_repeats == {"language_following": 2} and tiny.target_repeats == {}
     for bad, match in [
         ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
         ("model.patch=4", "ModelSize has no field 'patch'"),
@@ -353,6 +355,8 @@ def test_preset_overrides_by_name():
         ("model.patch_size=5", "patch_size"),  # the preset's own check: 32 px in 5 px patches
         ('fixed_fixtures=["sofa"]', r"Preset\.fixed_fixtures"),
         ('distinct_colours=["laundry"]', r"Preset\.distinct_colours"),
+        ('target_repeats={"dishes_in_sink": 2}', r"Preset\.target_repeats"),
+        ('target_repeats={"language_following": 6}', r"Preset\.target_repeats"),
     ]:
         with pytest.raises(ValueError, match=match):
             experiment.preset("tiny").overridden([bad])

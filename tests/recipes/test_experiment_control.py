@@ -89,6 +89,24 @@ def test_cartesian_steps_move_the_hand_and_replay_the_joint_expert():
     assert np.all(state_e.data.site_xpos[:, ee.site, 2] > z0 + 0.02)
 
 
+def test_target_repeats_record_each_scene_once_per_named_item():
+    task = experiment_control.make_task("language_following", "ee", image_size=8, horizon=6)
+    eps, initial = experiment_control.generate_demos(task, 3, seed=1, target_repeats=2)
+    assert len(eps) == 6
+    xy = initial.data.xpos[:, task.item_body, :2]
+    for i in range(3):  # a pair shares the scene, names two different items and acts differently
+        np.testing.assert_array_equal(xy[2 * i], xy[2 * i + 1])
+        assert initial.target[2 * i] != initial.target[2 * i + 1]
+        assert eps[2 * i]["prompt"] != eps[2 * i + 1]["prompt"]
+        assert np.abs(eps[2 * i]["actions"] - eps[2 * i + 1]["actions"]).max() > 0.01
+    assert not np.array_equal(xy[0], xy[2])  # while the pairs differ from each other
+    with pytest.raises(ValueError, match="target_repeats"):
+        experiment_control.generate_demos(task, 2, seed=1, target_repeats=6)
+    dishes = experiment_control.make_task("dishes_in_sink", "ee", image_size=8, horizon=1)
+    with pytest.raises(ValueError, match="target_repeats"):
+        experiment_control.generate_demos(dishes, 2, seed=1, target_repeats=2)
+
+
 def test_demos_name_random_items_in_training_and_random_policy_shapes():
     task = experiment_control.make_task("language_following", "ee", image_size=8, horizon=1)
     _, initial = experiment_control.generate_demos(task, 12, seed=0)
