@@ -161,7 +161,12 @@ def generate_demos(
     elif random_target:  # one scene's repeats name distinct items: a permutation's first few
         target = np.concatenate([rng.permutation(task.n_items)[:target_repeats] for _ in range(n)])
     return demos.rollout(
-        task, n * target_repeats, seed=seed, expert=task_expert(task), target=target, scene_repeats=target_repeats
+        task,
+        n * target_repeats,
+        seed=seed,
+        expert=task_expert(task),
+        target=target,
+        scene_repeats=target_repeats,
     )
 
 

@@ -164,10 +164,12 @@ class Preset:
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
         if bad_os:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
-        bad_tr = {t: r for t, r in self.target_repeats.items() if t != "language_following" or r not in range(1, 6)}
+        bad_tr = {
+            t: r for t, r in self.target_repeats.items() if t != "language_following" or r not in range(1, 6)
+        }
         if bad_tr:
             raise ValueError(
-                "Preset.target_repeats: expected language_following (the task whose prompts name one of its 5 "
+                "Preset.target_repeats: expected language_following (whose prompts name one of its 5 "
                 f"items) with 1-5 repeats, got {bad_tr}"
             )
         from embodiments.sim.tasks import check_fixture_names

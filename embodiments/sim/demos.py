@@ -48,7 +48,9 @@ def rollout(
     act = jax.jit(jax.vmap(expert))
     observe = jax.jit(task.observe_batch)
     if scene_repeats < 1 or n % scene_repeats:
-        raise ValueError(f"rollout scene_repeats: expected an integer >= 1 dividing n={n}, got {scene_repeats}")
+        raise ValueError(
+            f"rollout scene_repeats: expected an integer >= 1 dividing n={n}, got {scene_repeats}"
+        )
     keys = jax.random.split(jax.random.key(seed), n // scene_repeats)
     state = sim.reset(jax.numpy.repeat(keys, scene_repeats, axis=0))
     if target is not None:

@@ -373,7 +373,7 @@ def test_distinct_colours_give_every_item_of_the_named_tasks_its_own_colour():
     for preset, distinct in ((p, True), (experiment.preset("tiny"), False)):
         task = preset.make_task("language_following", split="eval")
         assert task.config.distinct_colours == distinct
-        cols = np.asarray(jax.vmap(lambda k: task.initial(k)[0].item_colour)(keys))
+        cols = np.asarray(jax.vmap(lambda k, t=task: t.initial(k)[0].item_colour)(keys))
         repeats = sum(len(set(row)) < len(row) for row in cols.tolist())
         assert (repeats == 0) if distinct else (repeats > 0)
     assert not p.make_task("dishes_in_sink").config.distinct_colours
