@@ -182,10 +182,14 @@ def run(
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of `successes` in `n` trials, inside [0, 1] (at 0 or n successes the
+    formula's end is 0 or 1 up to rounding, which would print as -0.00)."""
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"wilson: expected 0 <= successes <= n and n >= 1, got successes={successes}, n={n}")
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return float(centre - half), float(centre + half)
+    return max(0.0, float(centre - half)), min(1.0, float(centre + half))
 
 
 def summarise(result: dict) -> dict:

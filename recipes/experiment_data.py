@@ -255,8 +255,11 @@ def _record(task, eps: list[dict], initial, preset, where: str, *, full: bool = 
 
     layout, qpos0 = initial.layout, np.asarray(initial.data.qpos)
     episodes, vi, web = [], [], []
+    from recipes import experiment_control
+
+    mode = {"ee": "end_effector", "joint": "joint"}[experiment_control.control_of(task)]  # metadata only
     for i, d in enumerate(eps):
-        ep = Episode.from_dict(d, where=f"{where}[{i}]")
+        ep = Episode.from_dict({**d, "control_mode": mode}, where=f"{where}[{i}]")
         ep = trim_done(ep, keep=preset.keep_done) if full else ep
         episodes.append(ep)
         for a, b, text in _segments(ep.subtasks or []) if full else ():

@@ -63,6 +63,8 @@ def test_main_job_writes_every_stage(short_run):
     assert all(t["vi_segments"] > 0 and t["web_items"] > 0 for t in meta["tasks"].values())
     dishes = meta["tasks"]["dishes_in_sink"]
     assert dishes["openings"] == 2 and dishes["opening_frames"] == 2 * (3 + _p.action_horizon)
+    dishes_dir = json.loads((out / "data/ME-dishes_in_sink/meta.json").read_text())
+    assert dishes_dir["control_mode"] == "end_effector"  # the preset's "ee" control, not the default
     laundry = meta["tasks"]["laundry_in_basket"]
     assert laundry["openings"] == 1 and laundry["opening_frames"] == 4 + _p.action_horizon  # its own length
     srcs = experiment_data.sources(

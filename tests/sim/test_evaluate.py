@@ -61,6 +61,12 @@ def test_summary_and_chart(tmp_path):
     assert 0 <= s["progress"] <= 1 and s["n"] == 2
     lo, hi = evaluate.wilson(9, 10)
     assert 0.55 < lo < 0.9 < hi <= 1.0
+    for k, n in ((0, 15), (15, 15), (0, 1)):  # the ends are exact, never -0.00 or 1.0000001
+        lo, hi = evaluate.wilson(k, n)
+        assert 0.0 <= lo <= hi <= 1.0 and (lo == 0.0 if k == 0 else hi == 1.0)
+        assert f"{lo:.2f}" != "-0.00"
+    with pytest.raises(ValueError, match="wilson"):
+        evaluate.wilson(3, 2)
     evaluate.bar_chart([s], tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 1000
 
