@@ -165,7 +165,9 @@ class Preset:
         if bad_os:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
         bad_tr = {
-            t: r for t, r in self.target_repeats.items() if t != "language_following" or r not in range(1, 6)
+            t: r
+            for t, r in self.target_repeats.items()
+            if t != "language_following" or not (isinstance(r, int) and 1 <= r <= 5)
         }
         if bad_tr:
             raise ValueError(

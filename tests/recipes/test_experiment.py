@@ -359,6 +359,7 @@ def test_preset_overrides_by_name():
         ('distinct_colours=["laundry"]', r"Preset\.distinct_colours"),
         ('target_repeats={"dishes_in_sink": 2}', r"Preset\.target_repeats"),
         ('target_repeats={"language_following": 6}', r"Preset\.target_repeats"),
+        ('target_repeats={"language_following": 2.5}', r"Preset\.target_repeats"),
     ]:
         with pytest.raises(ValueError, match=match):
             experiment.preset("tiny").overridden([bad])
