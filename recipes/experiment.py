@@ -280,9 +280,11 @@ def run(
                     video_path = evaluate.video(result, run_dir / "rollout", stride=2)
                 except Exception as err:  # no OpenGL on this machine: the report says so
                     say(f"no rollout video ({type(err).__name__}: {err})")
+            # Only language following names one of several items; elsewhere `follow` is always true.
+            follow = f", follow {summ['follow']:.2f}" if name == "language_following" else ""
             say(
                 f"   {v.name} {name}: progress {summ['progress']:.2f} ± {summ['progress_ci95']:.2f}, "
-                f"success {summ['success']:.2f}, follow {summ['follow']:.2f}"
+                f"success {summ['success']:.2f}{follow}"
             )
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(res, indent=1))
