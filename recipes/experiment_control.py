@@ -38,6 +38,11 @@ from embodiments.sim import demos, experts, household
 from embodiments.sim.tasks import State, Task, lenient
 
 CONTROLS = ("joint", "ee")
+# The control mode names of `embodiments.spec.CONTROL_MODES` (what episode files record) per CONTROLS.
+EPISODE_CONTROL_MODE = {"joint": "joint", "ee": "end_effector"}
+# Tasks whose training demos name a uniformly random item (`generate_demos`; their eval scenes name the
+# farthest one).
+RANDOM_TARGET_TASKS = ("language_following",)
 # The box the Panda's grasp site visits in the demos (1 % / 99 % quantiles, rounded out): counter,
 # sink and drawer; the random policy's targets are uniform in it.
 WORKSPACE = ((0.25, -0.5, 0.4), (0.7, 0.5, 0.95))
@@ -149,7 +154,7 @@ def generate_demos(
     pixels then call for different actions, and only the prompt tells them apart (`n * target_repeats`
     episodes)."""
     if random_target is None:
-        random_target = task.config.name == "language_following" and task.config.split == "train"
+        random_target = task.config.name in RANDOM_TARGET_TASKS and task.config.split == "train"
     if target_repeats != 1 and not (random_target and 1 <= target_repeats <= task.n_items):
         raise ValueError(
             f"generate_demos target_repeats: expected 1, or 1-{task.n_items} (the scene's items) with random "

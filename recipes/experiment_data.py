@@ -257,7 +257,7 @@ def _record(task, eps: list[dict], initial, preset, where: str, *, full: bool = 
     episodes, vi, web = [], [], []
     from recipes import experiment_control
 
-    mode = {"ee": "end_effector", "joint": "joint"}[experiment_control.control_of(task)]  # metadata only
+    mode = experiment_control.EPISODE_CONTROL_MODE[experiment_control.control_of(task)]  # metadata only
     for i, d in enumerate(eps):
         ep = Episode.from_dict({**d, "control_mode": mode}, where=f"{where}[{i}]")
         ep = trim_done(ep, keep=preset.keep_done) if full else ep

@@ -164,17 +164,21 @@ class Preset:
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}
         if bad_os:
             raise ValueError(f"Preset.task_opening_steps: expected integers >= 1, got {bad_os}")
+        from embodiments.sim import household
+        from embodiments.sim.tasks import check_fixture_names
+        from recipes.experiment_control import RANDOM_TARGET_TASKS
+
+        items = {t: self.task_items.get(t) or household.config(t).scene.n_items for t in self.target_repeats}
         bad_tr = {
             t: r
             for t, r in self.target_repeats.items()
-            if t != "language_following" or not (isinstance(r, int) and 1 <= r <= 5)
+            if t not in RANDOM_TARGET_TASKS or not (isinstance(r, int) and 1 <= r <= items[t])
         }
         if bad_tr:
             raise ValueError(
-                "Preset.target_repeats: expected language_following (whose prompts name one of its 5 "
-                f"items) with 1-5 repeats, got {bad_tr}"
+                f"Preset.target_repeats: expected tasks of {RANDOM_TARGET_TASKS} (whose demos name a random "
+                f"item) with 1 to their item count ({items}) repeats, got {bad_tr}"
             )
-        from embodiments.sim.tasks import check_fixture_names
 
         check_fixture_names(self.fixed_fixtures, "Preset.fixed_fixtures")
         if self.control not in ("ee", "joint"):
