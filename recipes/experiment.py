@@ -96,6 +96,8 @@ def _stage_for(v: Variant, stage_name: str, p: Preset | None = None) -> stage_re
         # π0's stage never writes the state into the prompt (it takes a state vector), whatever the task
         keep = tuple(p.proprio_tasks) if st.state_in_prompt else ()
         st = dataclasses.replace(st, state_in_prompt=False, state_tasks=keep)
+    if p is not None and p.prompt_state_dims is not None:
+        st = dataclasses.replace(st, prompt_state_dims=p.prompt_state_dims)
     return st
 
 

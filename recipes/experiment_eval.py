@@ -112,6 +112,7 @@ class VLAPolicy:
         self.subtasks: list[list[str]] = []  # per call: the decoded subtask of every episode
         self.prompts: list[list[str]] = []  # per call: every episode's prompt
         self.places: list[list[str]] = []  # per call, with `subtask_where`: where the named item is
+        self.holding: list[np.ndarray] = []  # per call with 'sim' in the observation: the hand holds an item
         self._expert = self._item_xy = None
 
     def _expert_subtasks(self, sim) -> list[str]:
@@ -132,12 +133,14 @@ class VLAPolicy:
 
     def observation(self, images: dict, state: np.ndarray, prompts: list[str], subtasks=None):
         from pi05 import Observation
-        from pi05.data.transforms import quantile_normalize
+        from pi05.data.transforms import quantile_normalize, select_state_dims
         from pi05.prompt import batch
 
         cfg = self.model.config
         s = quantile_normalize(state, self.s01, self.s99)
-        text = [None if not self.state_in_prompt else s[i] for i in range(len(prompts))]
+        dims = self.preset.prompt_state_dims
+        shown = s if dims is None else select_state_dims(s, dims)
+        text = [None if not self.state_in_prompt else shown[i] for i in range(len(prompts))]
         if self.mode == "hierarchical":
             toks = [self.layout.subtask(p, state=t) for p, t in zip(prompts, text, strict=True)]
         elif self.mode == "expert_hl":  # the subtask as the text the expert attends to (`infer`'s layout)
@@ -179,6 +182,8 @@ class VLAPolicy:
 
         state = np.asarray(obs["state"], np.float32)
         self.prompts.append(list(obs["prompt"]))
+        if "sim" in obs:
+            self.holding.append(np.asarray(obs["sim"].held) >= 0)
         if self.task.config.subtask_where and "sim" in obs:
             from embodiments.sim.experts import where_words
 
@@ -254,6 +259,20 @@ def subtask_names_item_place(policy: VLAPolicy) -> float | None:
     return float(np.mean(hits))
 
 
+def place_while_empty(policy: VLAPolicy) -> dict[str, float] | None:
+    """How often the high level asks to place an item ("put the ... in ...") while the hand holds
+    nothing: the share of (episode, call) pairs and of episodes with at least one such call. The low level
+    then carries nothing to the goal. None without decoded subtasks recorded with the sim state."""
+    if policy.mode != "hierarchical" or not policy.subtasks or len(policy.holding) != len(policy.subtasks):
+        return None
+    place = np.array([[s.startswith("put ") for s in call] for call in policy.subtasks])  # (calls, b)
+    empty = place & ~np.stack(policy.holding)
+    return {
+        "place_while_empty_calls": float(empty.mean()),
+        "place_while_empty_episodes": float(empty.any(0).mean()),
+    }
+
+
 def summarise(rubric: dict) -> dict[str, Any]:
     """Progress (mean ± 95 % CI half-width), success and language following (Wilson 95 % CIs)."""
     progress = np.asarray(rubric["points"]) / np.asarray(rubric["max_points"])
@@ -270,6 +289,21 @@ def summarise(rubric: dict) -> dict[str, Any]:
         "follow": float(follow.mean()),
         "follow_ci95": wilson(int(follow.sum()), n),
         **_follow_given_pick(rubric, follow),
+        **_missed_grasps(rubric),
+    }
+
+
+def _missed_grasps(rubric: dict) -> dict[str, Any]:
+    """Grasps on nothing (`embodiments.sim.tasks.State.missed_grasps`): per episode, and the share of
+    episodes that closed the gripper on nothing before their first pick (Wilson 95 % CI)."""
+    if "missed_grasps" not in rubric:
+        return {}
+    before = np.asarray(rubric["missed_before_pick"]) > 0
+    k, n = int(before.sum()), before.shape[0]
+    return {
+        "missed_grasps": float(np.mean(rubric["missed_grasps"])),
+        "missed_before_pick": k / n,
+        "missed_before_pick_ci95": wilson(k, n),
     }
 
 
@@ -310,6 +344,9 @@ def evaluate_task(preset, task, policy, *, seed: int, video_episodes: int = 0) -
     place = subtask_names_item_place(policy) if isinstance(policy, VLAPolicy) else None
     if place is not None:
         summary["subtask_names_item_place"] = place
+    empty = place_while_empty(policy) if isinstance(policy, VLAPolicy) else None
+    if empty is not None:
+        summary.update(empty)
     return summary, result
 
 
@@ -452,6 +489,7 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
                 f"{lf['follow_ci95'][1]:.2f}]) vs chance {CHANCE_FOLLOW:.2f}: "
                 f"{'above' if ok else 'NOT above'} chance"
             )
+    lines += grasp_lines(results, tasks)
     if info.get("subtasks"):
         lines += ["", "## Decoded subtasks (hierarchical inference, first episodes, first calls)", ""]
         for t, subs in info["subtasks"].items():
@@ -471,6 +509,40 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
         json.dumps({"results": results, "checks": checks, "info": info}, indent=1, default=str)
     )
     return path
+
+
+def grasp_lines(results: dict[str, dict[str, dict]], tasks: list[str]) -> list[str]:
+    """The report's diagnostics table: per variant and task, the share of episodes that picked
+    anything, grasps on nothing per episode, the share of episodes that grasped on nothing before their
+    first pick and (hierarchical inference) that were told to place an item while holding none."""
+    rows = []
+    for v, r in results.items():
+        cells = []
+        for t in tasks:
+            m = r.get(t, {})
+            if "missed_grasps" not in m:
+                cells.append("–")
+                continue
+            cell = f"{m['picked']:.2f} / {m['missed_grasps']:.1f} / {m['missed_before_pick']:.2f}"
+            if "place_while_empty_episodes" in m:
+                cell += f" / {m['place_while_empty_episodes']:.2f}"
+            cells.append(cell)
+        if any(c != "–" for c in cells):
+            rows.append(f"| {v} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    return [
+        "",
+        "## Grasps and subtasks (diagnostics)",
+        "",
+        "Per task: episodes that picked anything / grasps on nothing per episode / episodes that grasped "
+        "on nothing before their first pick / (hierarchical) episodes whose high level asked to place an "
+        "item while the hand held none.",
+        "",
+        "| variant | " + " | ".join(tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+        *rows,
+    ]
 
 
 def device_string() -> str:

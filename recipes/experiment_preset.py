@@ -84,6 +84,11 @@ class Preset:
     # phase of the opening (session 14: with 12 drawer demos it did not lift the tiny drawer's score;
     # session 15: with 64 it did, the tiny default).
     proprio_tasks: tuple[str, ...] = ()
+    # Which of the robot's real state dims those prompts show (None: all); `(-1,)`: the gripper alone,
+    # the last dim of every simulated robot's state. The high level then sees whether the hand has
+    # closed, which the base camera's 32 px barely show, without the arm's position that the low level
+    # would extrapolate (README "main job", session 21).
+    prompt_state_dims: tuple[int, ...] | None = None
     # With `proprio`: the probability that a training example's prompt leaves the state out
     # (`pi05.data.transforms.Tokenize.state_dropout`), so the model must also find the items in the
     # images; evaluation always gives the state.
@@ -191,6 +196,9 @@ class Preset:
                 f"Preset.action_dim: {self.control!r} control of these tasks needs at least {need} "
                 f"(the largest robot's action), got {self.action_dim}"
             )
+        from pi05.data.transforms import check_state_dims
+
+        check_state_dims(self.prompt_state_dims, "Preset.prompt_state_dims")
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"Preset.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
         if not 1 <= self.execute <= self.action_horizon:
@@ -210,6 +218,8 @@ class Preset:
         d["proprio_tasks"] = tuple(d.get("proprio_tasks", ()))
         d["fixed_fixtures"] = tuple(d.get("fixed_fixtures", ()))
         d["distinct_colours"] = tuple(d.get("distinct_colours", ()))
+        if d.get("prompt_state_dims") is not None:
+            d["prompt_state_dims"] = tuple(d["prompt_state_dims"])
         if "model" in d:
             d["model"] = ModelSize(**d["model"])
         return cls(**d)
@@ -267,7 +277,8 @@ class Preset:
         string); a list becomes a tuple where the field holds one. The preset's own checks then run."""
         top: dict[str, Any] = {}
         model: dict[str, Any] = {}
-        fields = {f.name for f in dataclasses.fields(self)}
+        types = {f.name: f.type for f in dataclasses.fields(self)}
+        fields = set(types)
         model_fields = {f.name for f in dataclasses.fields(self.model)}
         for a in assignments:
             key, sep, text = a.partition("=")
@@ -292,7 +303,9 @@ class Preset:
                     f"preset override {a!r}: Preset has no field {key!r} (use model.<name> for the model; "
                     f"fields: {sorted(fields - {'model'})})"
                 )
-            if isinstance(value, list) and isinstance(getattr(self, key), tuple):
+            if isinstance(value, list) and (
+                isinstance(getattr(self, key), tuple) or "tuple" in str(types[key])
+            ):
                 value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
             top[key] = value
         if model:

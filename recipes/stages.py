@@ -41,6 +41,8 @@ class Stage:
     # Tasks whose examples keep the state in the prompt although `state_in_prompt` is off (the main
     # job's `Preset.proprio_tasks`; the task is read from the example's source name).
     state_tasks: tuple[str, ...] = ()
+    # Which real state dims the prompt shows (`pi05.data.transforms.Tokenize.state_dims`; None: all).
+    prompt_state_dims: tuple[int, ...] | None = None
     reinit: tuple[str, ...] = ()
     image_size: int | None = 28  # small images for CPU runs; None keeps the model's encoder size
     max_token_len: int | None = 64

@@ -117,6 +117,10 @@ class State:
     target: Int[Array, ""]  # the named item (language following) or 0
     t: Int[Array, ""]
     nan_actions: Int[Array, ""]
+    # Grasps on nothing: control steps at which the gripper is commanded closed from (nearly) fully
+    # open fingers with no item and no drawer handle within reach (all of them / before the first pick).
+    missed_grasps: Int[Array, ""]
+    missed_before_pick: Int[Array, ""]
 
 
 jax.tree_util.register_dataclass(State)
@@ -293,6 +297,8 @@ class Task:
             target=target,
             t=jnp.asarray(0, jnp.int32),
             nan_actions=jnp.asarray(0, jnp.int32),
+            missed_grasps=jnp.asarray(0, jnp.int32),
+            missed_before_pick=jnp.asarray(0, jnp.int32),
         )
 
     @lenient
@@ -378,6 +384,7 @@ class Task:
             state.handle_offset,
             state.drawer_target,
         )
+        hgrab = jnp.asarray(False)
         if self.drawer:
             q = d.qpos[self.drawer_qadr]
             hgrab = free_hand & ~grab & closed & can_grab
@@ -386,6 +393,10 @@ class Task:
             handle_held = closed & (handle_held | hgrab)
             target = jnp.clip(handle_offset - site[0], 0.0, scene.DRAWER_TRAVEL)
             drawer_target = jnp.where(handle_held, target, drawer_target)
+        # A grasp attempt starts where the command turns closed on (nearly) fully open fingers: one
+        # control step closes them past that, so each attempt counts once.
+        attempt = free_hand & closed & (d.qpos[self.finger_qadr[0]] > 0.9 * self.robot.gripper_open)
+        missed = (attempt & ~grab & ~hgrab).astype(jnp.int32)
         state = dataclasses.replace(
             state,
             held=held.astype(jnp.int32),
@@ -396,6 +407,8 @@ class Task:
             picked=picked,
             first_picked=first.astype(jnp.int32),
             nan_actions=state.nan_actions + bad.astype(jnp.int32),
+            missed_grasps=state.missed_grasps + missed,
+            missed_before_pick=state.missed_before_pick + missed * (state.first_picked < 0),
         )
         return state, self._ctrl(d, action, drawer_target, self.drawer)
 
@@ -491,6 +504,8 @@ class Task:
             "success": success,
             "follow": follow,
             "picked": state.first_picked >= 0,  # any item picked up (the first pick decides "follow")
+            "missed_grasps": state.missed_grasps,
+            "missed_before_pick": state.missed_before_pick,
         }
 
     # ----- text -------------------------------------------------------------------------------

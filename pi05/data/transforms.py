@@ -199,6 +199,26 @@ class PadTo:
 # -- tokens ----------------------------------------------------------------------------------------
 
 
+def check_state_dims(dims, field: str) -> None:
+    """`dims` is None or a non-empty tuple of distinct integers (indices, negative from the end)."""
+    if dims is None:
+        return
+    ok = (
+        isinstance(dims, tuple) and dims and all(isinstance(i, int) and not isinstance(i, bool) for i in dims)
+    )
+    if not ok or len(set(dims)) != len(dims):
+        raise ValueError(f"{field}: expected None or a non-empty tuple of distinct integers, got {dims!r}")
+
+
+def select_state_dims(state: np.ndarray, dims: tuple[int, ...]) -> np.ndarray:
+    """`state[..., dims]` (the real dims a prompt shows), with a clear error when one is out of range."""
+    n = state.shape[-1]
+    bad = [i for i in dims if not -n <= i < n]
+    if bad:
+        raise ValueError(f"indices {bad} are out of range for a state of {n} dims")
+    return np.asarray(state)[..., list(dims)]
+
+
 @dataclasses.dataclass(frozen=True)
 class Tokenize:
     """Tokens through ``pi05.prompt.PromptLayout``, by kind of example:
@@ -215,6 +235,10 @@ class Tokenize:
     per example from the loader's rng; training only). A model that always sees its state can predict
     most of a demonstration by continuing the motion the state shows, and then never learns to find the
     items in the images (`scripts/probe_image.py`); without the state it must look.
+
+    ``state_dims``: which of the example's real state dims (those of ``state_mask``, in order) the prompt
+    shows; None shows all. ``(-1,)`` keeps the last one, the gripper in every simulated robot's state
+    (`embodiments.sim`): whether the hand holds something, without the arm's position to extrapolate.
     """
 
     layout: Any
@@ -222,10 +246,12 @@ class Tokenize:
     state_in_prompt: bool = True
     control_in_prompt: bool = True
     state_dropout: float = 0.0
+    state_dims: tuple[int, ...] | None = None
 
     def __post_init__(self):
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"Tokenize.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
+        check_state_dims(self.state_dims, "Tokenize.state_dims")
 
     def __call__(self, ex: Example, rng: np.random.Generator) -> Example:
         kind = Kind(ex.get("kind", "ME"))
@@ -236,6 +262,11 @@ class Tokenize:
         dropped = bool(self.state_dropout) and rng.random() < self.state_dropout
         if self.state_in_prompt and has_state and not dropped:
             state = np.asarray(ex["state"])[mask]
+            if self.state_dims is not None:
+                try:
+                    state = select_state_dims(state, self.state_dims)
+                except ValueError as err:
+                    raise DataError(where, f"Tokenize.state_dims: {err}") from err
         try:
             if kind == Kind.WD:
                 toks = self.layout.vqa(ex["prompt"], ex["target"])

@@ -204,6 +204,43 @@ def test_expert_hl_policy_conditions_the_low_level_on_the_experts_subtask(short_
         experiment_eval.VLAPolicy(model, layout, stats, task, mode="oracle", state_in_prompt=False, preset=p)
 
 
+def test_prompt_state_dims_give_evaluation_the_prompt_training_had(short_run):
+    """With `Preset.prompt_state_dims`, the evaluation prompt shows the same state dims as the training
+    prompt of the same state (the gripper alone for `(-1,)`), not the whole state."""
+    from pi05.data.transforms import Tokenize, quantile_normalize
+    from recipes import experiment_latency
+
+    p, out, _ = short_run
+    _, model, layout, stats = experiment_latency.load_run(out)
+    task = p.make_task("dishes_in_sink")
+    state = np.array([[0.45, -0.1, 0.32, 0.0], [0.5, 0.1, 0.2, 1.0]], np.float32)  # hand xyz, gripper
+    images = {c: np.zeros((2, p.image_size, p.image_size, 3), np.float32) for c in model.config.cameras}
+    prompts = ["put the dishes in the sink"] * 2
+
+    def texts(preset):
+        pol = experiment_eval.VLAPolicy(
+            model, layout, stats, task, mode="hierarchical", state_in_prompt=True, preset=preset
+        )
+        obs = pol.observation(images, state, prompts)
+        toks, mask = np.asarray(obs.tokens), np.asarray(obs.token_mask)
+        return pol, [layout.text.decode(toks[i][mask[i]].tolist()) for i in range(2)]
+
+    gp = dataclasses.replace(p, prompt_state_dims=(-1,))
+    pol, grip = texts(gp)
+    _, full = texts(p)
+    s = quantile_normalize(state, pol.s01, pol.s99)
+    tok = Tokenize(layout, state_dims=(-1,))
+    for i in range(2):
+        ex = {"kind": "HL", "prompt": prompts[i], "target": "pick up the red cup", "state": s[i],
+              "state_mask": np.ones(4, bool), "embodiment": "panda"}  # fmt: skip
+        trained = tok(ex, np.random.default_rng(0))
+        train_text = layout.text.decode(trained["tokens"][trained["token_mask"]].tolist())
+        assert train_text.startswith(grip[i]) and "State: " in grip[i]
+        assert len(grip[i].split("State: ")[1].split(";")[0].split()) == 1  # one state bin
+        assert len(full[i].split("State: ")[1].split(";")[0].split()) == 4  # all four
+    assert grip[0] != grip[1]  # open and closed gripper: different bins
+
+
 def test_subtask_names_prompt_item():
     from types import SimpleNamespace
 
@@ -340,6 +377,7 @@ def test_preset_overrides_by_name():
             'proprio_tasks=["items_in_drawer"]',
             'fixed_fixtures=["sink"]',
             'target_repeats={"language_following": 2}',
+            "prompt_state_dims=[-1]",
         ]
     )
     tiny = experiment.preset("tiny")
@@ -350,6 +388,7 @@ def test_preset_overrides_by_name():
     assert p.proprio_tasks == ("items_in_drawer",) and p.name == "tiny"
     assert p.fixed_fixtures == ("sink",) and p.make_task("dishes_in_sink").config.fixed_fixtures == ("sink",)
     assert p.target_repeats == {"language_following": 2} and tiny.target_repeats == {}
+    assert p.prompt_state_dims == (-1,) and tiny.prompt_state_dims is None
     for bad, match in [
         ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
         ("model.patch=4", "ModelSize has no field 'patch'"),
@@ -360,6 +399,8 @@ def test_preset_overrides_by_name():
         ('target_repeats={"dishes_in_sink": 2}', r"Preset\.target_repeats"),
         ('target_repeats={"language_following": 6}', r"Preset\.target_repeats"),
         ('target_repeats={"language_following": 2.5}', r"Preset\.target_repeats"),
+        ("prompt_state_dims=[]", r"Preset\.prompt_state_dims"),
+        ("prompt_state_dims=[0, 0]", r"Preset\.prompt_state_dims"),
     ]:
         with pytest.raises(ValueError, match=match):
             experiment.preset("tiny").overridden([bad])
@@ -470,3 +511,36 @@ def test_preset_unroll_changes_speed_not_numbers():
     assert np.isfinite(float(la)) and float(ma["ce"]) > 0 and float(ma["flow"]) > 0
     np.testing.assert_allclose(float(la), float(lb), rtol=1e-5)
     np.testing.assert_allclose(float(ma["flow"]), float(mb["flow"]), rtol=1e-5)
+
+
+def test_place_while_empty_and_missed_grasps_in_the_summary_and_report():
+    from types import SimpleNamespace
+
+    pol = SimpleNamespace(
+        mode="hierarchical",
+        subtasks=[
+            ["pick up the red cup", "put the red cup in the sink"],
+            ["put the red cup in the sink"] * 2,
+        ],
+        holding=[np.array([False, False]), np.array([True, False])],
+    )
+    got = experiment_eval.place_while_empty(pol)  # type: ignore[arg-type]
+    # calls x episodes: (pick, put-empty), (put-holding, put-empty): 2 of 4 calls, episode 1 only
+    assert got == {"place_while_empty_calls": 0.5, "place_while_empty_episodes": 0.5}
+    assert experiment_eval.place_while_empty(SimpleNamespace(mode="flat", subtasks=[], holding=[])) is None
+    rubric = {
+        "points": np.array([1.0, 0.0, 0.0, 2.0]),
+        "max_points": np.full(4, 2.0),
+        "success": np.array([False, False, False, True]),
+        "follow": np.zeros(4, bool),
+        "picked": np.array([True, False, False, True]),
+        "missed_grasps": np.array([0, 3, 1, 2]),
+        "missed_before_pick": np.array([0, 3, 1, 0]),
+    }
+    s = experiment_eval.summarise(rubric)
+    assert s["missed_grasps"] == 1.5 and s["missed_before_pick"] == 0.5
+    lo, hi = s["missed_before_pick_ci95"]
+    assert lo < 0.5 < hi
+    lines = experiment_eval.grasp_lines({"pi05": {"dishes_in_sink": {**s, **got}}}, ["dishes_in_sink"])
+    assert "| pi05 | 0.50 / 1.5 / 0.50 / 0.50 |" in lines
+    assert experiment_eval.grasp_lines({"pi05": {"t": {"progress": 0.1}}}, ["t"]) == []

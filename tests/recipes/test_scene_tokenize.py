@@ -130,3 +130,27 @@ def test_state_tasks_keep_their_state_when_the_prompt_leaves_it_out():
     assert p.state_in_prompt_for("items_in_drawer") and not p.state_in_prompt_for("dishes_in_sink")
     with pytest.raises(ValueError, match=r"Preset\.proprio_tasks"):
         dataclasses.replace(p, proprio_tasks=("no_such_task",))
+
+
+def test_state_dims_show_only_the_chosen_dims_in_the_prompt():
+    from pi05.prompt import discretize_state
+
+    base = _tok(8, max_len=96)
+    ex = _example()
+    ex["state"] = np.linspace(-0.9, 0.9, 12).astype(np.float32)  # 12 distinct state bins
+    bins = discretize_state(ex["state"], 32)
+
+    def text(tok):
+        out = tok(ex, np.random.default_rng(0))
+        prompt = out["token_mask"] & ~out["token_ar_mask"]  # the prefix: no FAST ids
+        return base.layout.text.decode(out["tokens"][prompt].tolist())
+
+    full, last = text(base), text(dataclasses.replace(base, state_dims=(-1,)))
+    assert f"State: {' '.join(map(str, bins))};" in full
+    assert f"State: {bins[-1]};" in last  # the last real dim (the gripper in the simulated robots) alone
+    assert f"State: {bins[0]} {bins[-1]};" in text(dataclasses.replace(base, state_dims=(0, -1)))
+    with pytest.raises(DataError, match=r"state_dims.*out of range for a state of 12 dims"):
+        dataclasses.replace(base, state_dims=(12,))(ex, np.random.default_rng(0))
+    for bad in [(), (1, 1), (0.5,), [0], (True,), 3]:
+        with pytest.raises(ValueError, match=r"Tokenize\.state_dims"):
+            dataclasses.replace(base, state_dims=bad)

@@ -50,6 +50,7 @@ def test_expert_succeeds_random_fails(name):
     assert np.all((r["points"] >= 0) & (r["points"] <= r["max_points"]))
     assert r["success"].mean() >= 0.95, r
     assert np.all(r["points"] == r["max_points"])
+    assert np.all(r["missed_grasps"] == 0) and np.all(r["missed_before_pick"] == 0)  # every grasp holds
     rnd = evaluate.run(
         evaluate.EvalConfig(task=name, n_episodes=4, execute=10, horizon=40, video_episodes=0, image_size=8),
         evaluate.random_policy(t, horizon=10),
@@ -294,3 +295,29 @@ def test_drawer_and_item_are_in_the_base_cameras_view_and_opening_shows():
     # grey drawer's opening moved the mean pixel by ~1.2 of 255 levels, this one by ~6).
     mean_change = np.abs(a - b).mean((1, 2, 3)) * 127.5
     assert mean_change.min() > 3.0, mean_change
+
+
+def test_missed_grasps_count_each_grasp_on_nothing_once():
+    """Holding the arm at home (high over the counter) and closing the gripper twice, with a pause to
+    reopen: two grasps on nothing, both before any pick; the closed steps in between do not count."""
+    t = task("dishes_in_sink")
+    closed = [1.0] * 5 + [0.0] * 10 + [1.0] * 5  # 20 control steps
+    calls = iter(range(len(closed)))
+
+    def policy(obs, key):
+        action = np.array(obs["state"], np.float32)  # hold the joints (the state's layout is the action's)
+        action[:, -1] = closed[next(calls)]
+        return action[:, None]
+
+    res = evaluate.run(
+        evaluate.EvalConfig(
+            task="dishes_in_sink", n_episodes=2, execute=1, horizon=len(closed), video_episodes=0,
+            image_size=8, backend="host",
+        ),
+        evaluate.blind(policy),
+        task=t,
+    )  # fmt: skip
+    r = res["rubric"]
+    assert not r["picked"].any()
+    np.testing.assert_array_equal(r["missed_grasps"], [2, 2])
+    np.testing.assert_array_equal(r["missed_before_pick"], [2, 2])
