@@ -9,16 +9,12 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Session 19: `sample_actions` at batch 1, unrolled, fused
-# layout, under compiler settings the earlier calls did not try (the flow steps are bound by ~12 small
-# kernels per expert layer, session 6's profile):
-#   (sessions 17-18 timed the train steps: train_step_full_gpu_s17_*, _s18_ce 1.128 s, _s18_dense 1.157 s,
-#   _s18_ce64 1.121 s on an H200. Retag the steps below before the next call.)
-#   1. inference_gpu_s19: XLA's default flags, the baseline of the call                       (~110 s)
-#   2. inference_gpu_s19_tga: `--xla_gpu_triton_gemm_any=true` (the autotuner may pick a Triton GEMM for
-#      any matmul, the 50-row flow-step GEMMs included)                                        (~110 s)
-#   3. inference_gpu_s19_cudnn: cuDNN fused attention (`--attn cudnn`)                         (~110 s)
-#   4. inference_gpu_s19_cublas: `--xla_gpu_enable_triton_gemm=false` (cuBLAS for every matmul) (~110 s)
+# Steps (results in benchmarks/results/<name>.json). Session 21: the current code re-measured (no GPU call
+# since session 19), on whichever card the call gets, and a fresh kernel profile (session 8's is the last):
+#   (session 19: inference_gpu_s19{,_tga,_cudnn,_cublas}, H200: compiler settings, none faster than the
+#   default; sessions 17-18: train_step_full_gpu_s17_*, _s18_*. Retag the steps below before the next call.)
+#   1. inference_gpu_s21: sample_actions at batch 1 and 8 and hierarchical infer, unrolled        (~200 s)
+#   2. profile_gpu_s21: sample_actions and prefill, kernels by kind                              (~150 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -42,9 +38,6 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-I="python benchmarks/inference.py --unroll --batches 1 --skip-infer"
-step inference_gpu_s19 110 $I --tag _s19
-step inference_gpu_s19_tga 110 env XLA_FLAGS=--xla_gpu_triton_gemm_any=true $I --tag _s19_tga
-step inference_gpu_s19_cudnn 110 $I --attn cudnn --tag _s19_cudnn
-step inference_gpu_s19_cublas 110 env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $I --tag _s19_cublas
+step inference_gpu_s21 200 python benchmarks/inference.py --unroll --batches 1,8 --tag _s21
+step profile_gpu_s21 150 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s21
 for s in "${skipped[@]}"; do echo "skipped: $s"; done
