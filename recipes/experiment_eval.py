@@ -514,7 +514,8 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
 def grasp_lines(results: dict[str, dict[str, dict]], tasks: list[str]) -> list[str]:
     """The report's diagnostics table: per variant and task, the share of episodes that picked
     anything, grasps on nothing per episode, the share of episodes that grasped on nothing before their
-    first pick and (hierarchical inference) that were told to place an item while holding none."""
+    first pick and (hierarchical inference) the share of calls whose decoded subtask asked to place an
+    item while the hand held none."""
     rows = []
     for v, r in results.items():
         cells = []
@@ -524,8 +525,8 @@ def grasp_lines(results: dict[str, dict[str, dict]], tasks: list[str]) -> list[s
                 cells.append("–")
                 continue
             cell = f"{m['picked']:.2f} / {m['missed_grasps']:.1f} / {m['missed_before_pick']:.2f}"
-            if "place_while_empty_episodes" in m:
-                cell += f" / {m['place_while_empty_episodes']:.2f}"
+            if "place_while_empty_calls" in m:
+                cell += f" / {m['place_while_empty_calls']:.2f}"
             cells.append(cell)
         if any(c != "–" for c in cells):
             rows.append(f"| {v} | " + " | ".join(cells) + " |")
@@ -536,8 +537,8 @@ def grasp_lines(results: dict[str, dict[str, dict]], tasks: list[str]) -> list[s
         "## Grasps and subtasks (diagnostics)",
         "",
         "Per task: episodes that picked anything / grasps on nothing per episode / episodes that grasped "
-        "on nothing before their first pick / (hierarchical) episodes whose high level asked to place an "
-        "item while the hand held none.",
+        "on nothing before their first pick / (hierarchical inference) calls whose decoded subtask asked to "
+        "place an item while the hand held none.",
         "",
         "| variant | " + " | ".join(tasks) + " |",
         "|---|" + "---|" * len(tasks),

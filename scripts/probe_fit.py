@@ -15,7 +15,9 @@ level says instead.
 Rollout (`--rollout TASK`): unseen scenes (the report's split and seed), printing every 20 control
 steps the distance from the robot to what it should reach first (the TIAGo's base to the laundry item,
 the Panda's hand to the drawer handle or, in `language_following`, to the named item), and the decoded
-subtasks.
+subtasks; at the end, for the episodes that closed the gripper on nothing before any pick, where the
+hand was at the first such grasp (xy distance to the nearest item, height above it), and how often the
+high level asked to place an item while the hand held none.
 """
 
 from __future__ import annotations
@@ -106,7 +108,7 @@ def rollout(run: Path, name: str, steps: int, scenes: int) -> None:
     import jax
 
     from embodiments.sim import host
-    from recipes import experiment_latency
+    from recipes import experiment_eval, experiment_latency
 
     p, model, layout, stats = experiment_latency.load_run(run)
     task = p.make_task(name, split=p.eval_split)
@@ -120,10 +122,22 @@ def rollout(run: Path, name: str, steps: int, scenes: int) -> None:
     ]
     observe = jax.jit(task.observe_batch)
     np.set_printoptions(precision=2, suppress=True)
+    miss_xy, miss_z, miss_step = (np.full(scenes, np.nan) for _ in range(3))
     for c in range(-(-steps // p.execute)):
         chunk = np.asarray(pol({**observe(state), "prompt": prompts, "sim": state}, jax.random.key(c)))
         for j in range(p.execute):
+            before = np.asarray(state.missed_before_pick)
+            site = np.asarray(state.data.site_xpos)[:, task.site]
+            items = np.asarray(state.data.xpos)[:, task.item_body]
             state = sim.step(state, chunk[:, j])
+            first = (np.asarray(state.missed_before_pick) > before) & np.isnan(miss_step)
+            if first.any() and items.shape[1]:  # where the hand was when it first grasped on nothing
+                xy = np.linalg.norm(items[..., :2] - site[:, None, :2], axis=-1)
+                near = xy.argmin(-1)
+                rows = np.arange(scenes)
+                miss_xy[first] = xy[rows, near][first]
+                miss_z[first] = (site[:, 2] - items[rows, near, 2])[first]
+                miss_step[first] = c * p.execute + j
         if (c * p.execute) % 20 == 0:
             d = state.data
             if task.robot.holonomic_base:
@@ -148,6 +162,24 @@ def rollout(run: Path, name: str, steps: int, scenes: int) -> None:
                     what = f"hand-named item (nearest is named: {(per_item.argmin(-1) == tgt).astype(int)})"
             print(f"step {(c + 1) * p.execute:4d} {what} (m): {dist}  subtasks: {pol.subtasks[-1][:3]}")
     print("picked:", np.asarray(state.picked).any(-1), "opened:", np.asarray(state.opened))
+    missed = ~np.isnan(miss_step)
+    print(f"grasped on nothing before any pick: {int(missed.sum())} / {scenes} episodes")
+    if missed.any():
+        print("  at control step", miss_step[missed].astype(int))
+        print("  hand to the nearest item in xy (cm)", np.round(100 * miss_xy[missed]).astype(int))
+        print("  hand above that item (cm)", np.round(100 * miss_z[missed]).astype(int))
+        print(
+            f"  median: {100 * np.median(miss_xy[missed]):.0f} cm off in xy, "
+            f"{100 * np.median(miss_z[missed]):.0f} cm above; within the grasp's 4 cm in xy: "
+            f"{int((miss_xy[missed] < 0.04).sum())}"
+        )
+    empty = experiment_eval.place_while_empty(pol)
+    if empty is not None:
+        print(
+            f"high level asked to place an item while the hand held none: in "
+            f"{empty['place_while_empty_episodes']:.2f} of the episodes, "
+            f"{empty['place_while_empty_calls']:.2f} of the calls"
+        )
     if name == "language_following":
         print("first pick is the named item:", np.asarray(state.first_picked) == np.asarray(target))
 

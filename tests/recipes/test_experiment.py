@@ -521,12 +521,13 @@ def test_place_while_empty_and_missed_grasps_in_the_summary_and_report():
         subtasks=[
             ["pick up the red cup", "put the red cup in the sink"],
             ["put the red cup in the sink"] * 2,
+            ["pick up the red cup"] * 2,
         ],
-        holding=[np.array([False, False]), np.array([True, False])],
+        holding=[np.array([False, False]), np.array([True, False]), np.array([False, False])],
     )
     got = experiment_eval.place_while_empty(pol)  # type: ignore[arg-type]
-    # calls x episodes: (pick, put-empty), (put-holding, put-empty): 2 of 4 calls, episode 1 only
-    assert got == {"place_while_empty_calls": 0.5, "place_while_empty_episodes": 0.5}
+    # calls x episodes: (pick, put-empty), (put-holding, put-empty), (pick, pick): 2 of 6, episode 1 only
+    assert got == {"place_while_empty_calls": pytest.approx(1 / 3), "place_while_empty_episodes": 0.5}
     assert experiment_eval.place_while_empty(SimpleNamespace(mode="flat", subtasks=[], holding=[])) is None
     rubric = {
         "points": np.array([1.0, 0.0, 0.0, 2.0]),
@@ -542,5 +543,5 @@ def test_place_while_empty_and_missed_grasps_in_the_summary_and_report():
     lo, hi = s["missed_before_pick_ci95"]
     assert lo < 0.5 < hi
     lines = experiment_eval.grasp_lines({"pi05": {"dishes_in_sink": {**s, **got}}}, ["dishes_in_sink"])
-    assert "| pi05 | 0.50 / 1.5 / 0.50 / 0.50 |" in lines
+    assert "| pi05 | 0.50 / 1.5 / 0.50 / 0.33 |" in lines
     assert experiment_eval.grasp_lines({"pi05": {"t": {"progress": 0.1}}}, ["t"]) == []
