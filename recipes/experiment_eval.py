@@ -139,7 +139,10 @@ class VLAPolicy:
         cfg = self.model.config
         s = quantile_normalize(state, self.s01, self.s99)
         dims = self.preset.prompt_state_dims
-        shown = s if dims is None else select_state_dims(s, dims)
+        try:
+            shown = s if dims is None else select_state_dims(s, dims)
+        except ValueError as err:
+            raise ValueError(f"Preset.prompt_state_dims ({self.task.config.name}): {err}") from err
         text = [None if not self.state_in_prompt else shown[i] for i in range(len(prompts))]
         if self.mode == "hierarchical":
             toks = [self.layout.subtask(p, state=t) for p, t in zip(prompts, text, strict=True)]

@@ -239,6 +239,8 @@ def test_prompt_state_dims_give_evaluation_the_prompt_training_had(short_run):
         assert len(grip[i].split("State: ")[1].split(";")[0].split()) == 1  # one state bin
         assert len(full[i].split("State: ")[1].split(";")[0].split()) == 4  # all four
     assert grip[0] != grip[1]  # open and closed gripper: different bins
+    with pytest.raises(ValueError, match=r"Preset\.prompt_state_dims \(dishes_in_sink\).*out of range"):
+        texts(dataclasses.replace(p, prompt_state_dims=(4,)))  # the Panda's state has 4 dims
 
 
 def test_subtask_names_prompt_item():
