@@ -49,7 +49,7 @@ MODES = ("plain", "memo", "memo+cache")
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path)
-    ap.add_argument("--preset", default="small")
+    ap.add_argument("--preset", default="small", help="a preset name, or 'run': RUN_DIR/preset.json")
     ap.add_argument("--stage", default="posttrain", choices=["pretrain", "posttrain"])
     ap.add_argument("--batches", type=int, default=80)
     ap.add_argument("--modes", default=",".join(MODES))
@@ -64,7 +64,10 @@ def main(argv: list[str] | None = None) -> dict:
     from pi05 import fast as fast_mod
     from recipes import experiment, experiment_data, experiment_train
 
-    p = experiment.preset(args.preset)
+    if args.preset == "run":
+        p = experiment.Preset.from_dict(json.loads((args.run / "preset.json").read_text()))
+    else:
+        p = experiment.preset(args.preset)
     meta = json.loads((args.run / "data" / "meta.json").read_text())
     stats = json.loads((args.run / "tokenizers" / "stats.json").read_text())
     fast = fast_mod.load(args.run / "tokenizers" / "fast")

@@ -262,6 +262,16 @@ def subtask_names_item_place(policy: VLAPolicy) -> float | None:
     return float(np.mean(hits))
 
 
+def item_place_majority(policy: VLAPolicy) -> float | None:
+    """With `subtask_where`: the share of episodes whose named item sits in this evaluation's most
+    common slot, i.e. what a high level that always names that slot would get against
+    `subtask_names_item_place` (the eval scenes name the farthest item, so the back row dominates)."""
+    if not policy.places:
+        return None
+    _, counts = np.unique(np.asarray(policy.places[0]), return_counts=True)
+    return float(counts.max() / counts.sum())
+
+
 def place_while_empty(policy: VLAPolicy) -> dict[str, float] | None:
     """How often the high level asks to place an item ("put the ... in ...") while the hand holds
     nothing: the share of (episode, call) pairs and of episodes with at least one such call. The low level
@@ -347,6 +357,7 @@ def evaluate_task(preset, task, policy, *, seed: int, video_episodes: int = 0) -
     place = subtask_names_item_place(policy) if isinstance(policy, VLAPolicy) else None
     if place is not None:
         summary["subtask_names_item_place"] = place
+        summary["item_place_majority"] = item_place_majority(policy)  # type: ignore[arg-type]
     empty = place_while_empty(policy) if isinstance(policy, VLAPolicy) else None
     if empty is not None:
         summary.update(empty)
@@ -475,6 +486,11 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
             lines.append(
                 f"- language following, high level grounding: the first decoded subtask names the slot "
                 f"of the prompt's item in {lf['subtask_names_item_place']:.2f} of the episodes"
+                + (
+                    f" (always naming the most common slot: {lf['item_place_majority']:.2f})"
+                    if lf.get("item_place_majority") is not None
+                    else ""
+                )
             )
         if lf is not None and "follow_given_pick_counts" in lf:
             k, m = lf["follow_given_pick_counts"]

@@ -124,6 +124,10 @@ class Preset:
     pretrain_steps: int = 200
     posttrain_steps: int = 700
     lr: float = 1e-3
+    # An exponential moving average of the weights in the stages that train the flow expert
+    # (post-training, π0), evaluated in place of the last step's (`OptimConfig.ema_decay`; openpi's π0
+    # configs use 0.99); None: the last step's weights. The last step's stay in ``model_last.eqx``.
+    ema_decay: float | None = None
     augment: bool = False
     dtype: str = "float32"
     save_every: int = 200
@@ -201,6 +205,8 @@ class Preset:
         check_state_dims(self.prompt_state_dims, "Preset.prompt_state_dims")
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"Preset.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"Preset.ema_decay: expected in (0, 1) or None, got {self.ema_decay!r}")
         if not 1 <= self.execute <= self.action_horizon:
             raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
 

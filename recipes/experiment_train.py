@@ -236,12 +236,15 @@ def train_stage(
         if stage.reinit:
             model = reinit(model, zoo.build(cfg, key=jr.fold_in(key, 17)), stage.reinit)
     warmup = min(20, max(1, steps // 10))
+    # The EMA only where the flow expert trains (post-training, π0): pre-training's 150 steps are too few
+    # for an average that starts at the initial weights.
+    ema = preset.ema_decay if stage.flow_weight > 0 else None
     optim = OptimConfig(
         peak_lr=preset.lr,
         end_lr=preset.lr / 10,
         warmup_steps=warmup,
         decay_steps=max(steps, warmup + 1),
-        ema_decay=None,
+        ema_decay=ema,
     )
     trainer = Trainer(
         model,
@@ -257,11 +260,16 @@ def train_stage(
     )
     meta = {"stage": stage, "model_config": cfg, "norm_stats": stats, "preset": preset.name}
     result = fit(trainer, loader, loop, meta=meta)
-    eqx.tree_serialise_leaves(out_dir / "model.eqx", trainer.model(result.state))
+    # With the EMA, model.eqx (what the next stage and the evaluation load) holds the average and
+    # model_last.eqx the last step's weights.
+    eqx.tree_serialise_leaves(out_dir / "model.eqx", trainer.model(result.state, use_ema=ema is not None))
+    if ema is not None:
+        eqx.tree_serialise_leaves(out_dir / "model_last.eqx", trainer.model(result.state))
     hist = result.history
     summary = {
         "stage": stage.name,
         "steps": steps,
+        "ema_decay": ema,
         "kinds": list(stage.kinds),
         "first": hist[0] if hist else {},
         "final": hist[-1] if hist else {},

@@ -380,6 +380,7 @@ def test_preset_overrides_by_name():
             'fixed_fixtures=["sink"]',
             'target_repeats={"language_following": 2}',
             "prompt_state_dims=[-1]",
+            "ema_decay=0.995",
         ]
     )
     tiny = experiment.preset("tiny")
@@ -391,6 +392,7 @@ def test_preset_overrides_by_name():
     assert p.fixed_fixtures == ("sink",) and p.make_task("dishes_in_sink").config.fixed_fixtures == ("sink",)
     assert p.target_repeats == {"language_following": 2} and tiny.target_repeats == {}
     assert p.prompt_state_dims == (-1,) and tiny.prompt_state_dims is None
+    assert p.ema_decay == 0.995
     for bad, match in [
         ("posttrain_step=3", "Preset has no field 'posttrain_step'"),
         ("model.patch=4", "ModelSize has no field 'patch'"),
@@ -403,6 +405,8 @@ def test_preset_overrides_by_name():
         ('target_repeats={"language_following": 2.5}', r"Preset\.target_repeats"),
         ("prompt_state_dims=[]", r"Preset\.prompt_state_dims"),
         ("prompt_state_dims=[0, 0]", r"Preset\.prompt_state_dims"),
+        ("ema_decay=1.0", r"Preset\.ema_decay"),
+        ("ema_decay=0", r"Preset\.ema_decay"),
     ]:
         with pytest.raises(ValueError, match=match):
             experiment.preset("tiny").overridden([bad])

@@ -83,6 +83,7 @@ def test_place_metric_and_preset_checks():
         places=[["back left", "back left", "middle right"]],
     )
     assert experiment_eval.subtask_names_item_place(pol) == pytest.approx(1 / 3)  # type: ignore[arg-type]
+    assert experiment_eval.item_place_majority(pol) == pytest.approx(2 / 3)  # type: ignore[arg-type]
     assert experiment_eval.subtask_names_item_place(SimpleNamespace(subtasks=[["a"]], places=[])) is None  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="subtask_where"):
         dataclasses.replace(experiment.preset("tiny"), subtask_where=("laundry_in_basket",))
