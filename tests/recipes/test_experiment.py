@@ -50,6 +50,7 @@ def test_main_job_writes_every_stage(short_run):
         "tokenizers/fast/tokenizer.json",
         "train/pi05/pretrain/model.eqx",
         "train/pi05/posttrain/model.eqx",
+        "train/pi05/posttrain/model_last.eqx",  # the tiny preset's EMA: model.eqx holds the average
         "eval/pi05.json",
         "eval/random.json",
         "eval/implicit-HL.json",
@@ -58,6 +59,11 @@ def test_main_job_writes_every_stage(short_run):
         "figures/comparison.png",
     ):
         assert (out / path).exists(), path
+    # The EMA trains in post-training only; what the evaluation loads is the average, not the last step.
+    post = out / "train/pi05/posttrain"
+    assert not (out / "train/pi05/pretrain/model_last.eqx").exists()
+    assert (post / "model.eqx").read_bytes() != (post / "model_last.eqx").read_bytes()
+    assert json.loads((post / "summary.json").read_text())["ema_decay"] == _p.ema_decay == 0.99
     meta = json.loads((out / "data/meta.json").read_text())
     assert {t["embodiment"] for t in meta["tasks"].values()} == {"panda", "tiago"}
     assert all(t["vi_segments"] > 0 and t["web_items"] > 0 for t in meta["tasks"].values())
