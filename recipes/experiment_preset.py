@@ -387,9 +387,9 @@ PRESETS = {
         pretrain_steps=150,
         posttrain_steps=2700,  # 3 600 at 8 px patches (sessions 13-16)
         lr=1.5e-3,
-        # The EMA of post-training's weights (session 22): on one training run, against its last step's
-        # weights, every task rose (dishes 0.09 -> 0.16, drawer 0.09 -> 0.17, language following 0.06 ->
-        # 0.11, laundry 0.11 -> 0.14) and the language-following episodes with a pick 0.31 -> 0.53.
+        # The EMA of post-training's weights (session 22): against the last step's weights of the same
+        # runs it raised 10 of 12 task scores over seeds 0-2 (mean +0.04 dishes, +0.04 drawer, +0.02
+        # language following, 0.00 laundry) and passed the same checks (README "main job", session 22).
         ema_decay=0.99,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's
