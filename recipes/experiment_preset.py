@@ -376,7 +376,8 @@ PRESETS = {
         # 2x their kinds' weight (~13 % of post-training; 4x with the openings: 24 %, and dishes and
         # language following fell to 0, session 19), the laundry's at 2x (with its openings: ~19 %).
         task_weights={"items_in_drawer": 2.0, "laundry_in_basket": 2.0},
-        eval_episodes=32,
+        # 96 unseen scenes per task (32 until session 22): the CIs about half as wide, for ~1 more minute.
+        eval_episodes=96,
         execute=2,  # closed loop: 2 of the 10 actions of each chunk run before the next call
         # Unrolled layers and 72 tokens: the CPU step is 1.6x faster than scanned at 96, and the time
         # goes to more post-training steps. Every Panda and HL example fits (at most 70 tokens); the
