@@ -394,15 +394,27 @@ PRESETS = {
         ema_decay=0.99,
     ),
     # One GPU: 32 px images, a 6-layer width-256 model, many more demos and steps; the tiny preset's
-    # lessons (fixed fixture colours, many cheap opening scenes for the Panda tasks).
+    # lessons (session 23): fixed fixture colours, the cabinet fixed, cheap opening scenes for every
+    # task, no state tokens in π0.5's prompts, the drawer's and laundry's sources at 2x, more of the
+    # steps in post-training and the EMA of its weights. Unlike tiny, both cameras (the wrist camera
+    # halved the tiny model's grasps on nothing, session 22; a GPU affords its tokens).
     "small": Preset(
         name="small",
         tasks=_ALL,
         eval_tasks=tuple(t for t, _ in _ALL),
         demos=256,
         palette="fixed",
-        openings={"dishes_in_sink": 1024, "language_following": 1024},
+        fixed_fixtures=("cabinet",),
+        openings={
+            "dishes_in_sink": 1024,
+            "language_following": 1024,
+            "laundry_in_basket": 512,
+            "items_in_drawer": 256,
+        },
+        task_opening_steps={"laundry_in_basket": 64, "items_in_drawer": 40},
         opening_share=1.0,
+        proprio=False,
+        task_weights={"items_in_drawer": 2.0, "laundry_in_basket": 2.0},
         eval_episodes=64,
         image_size=32,
         model=ModelSize(
@@ -424,9 +436,12 @@ PRESETS = {
         execute=4,
         flow_steps=10,
         batch_size=64,
-        pretrain_steps=6000,
-        posttrain_steps=6000,
+        # 4 000 + 8 000 steps (6 000 + 6 000 until session 22): π0 trains its expert for all of its
+        # steps and was ahead on the drawer and the laundry (session 14); tiny pre-trains 150 of 2 850.
+        pretrain_steps=4000,
+        posttrain_steps=8000,
         lr=3e-4,
+        ema_decay=0.99,
         # No image augmentation (session 11; sessions 8-10 used openpi's): the simulated cameras are
         # fixed, items must be found to within the 4 cm grasp assist at 32 px (1 px ~ 3 cm), and the
         # recipe's crop / rotation moves pixels by up to ~1.4 px and its colour jitter blurs the colours
