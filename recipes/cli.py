@@ -168,6 +168,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--steps-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--data-scale", type=float, default=1.0, help=argparse.SUPPRESS)
     r.add_argument("--no-video", action="store_true")
+    rp = sub.add_parser("report", help="rewrite a run's report.md and figure from its eval JSONs")
+    rp.add_argument("run", help="a `pi05 run` directory (preset.json and eval/*.json; no data needed)")
     la = sub.add_parser("latency", help="a trained run under injected inference delay: sync / naive / RTC")
     la.add_argument("--run", required=True, help="a finished `pi05 run` directory")
     la.add_argument("--tasks", nargs="*", default=None, help="default: the preset's eval tasks")
@@ -190,6 +192,10 @@ def main(argv: list[str] | None = None) -> None:
         p = experiment.preset(a.preset).scaled(a.steps_scale, a.data_scale).overridden(a.set)
         res = experiment.run(p, a.out, tuple(a.compare), video=not a.no_video)
         print(Path(res["report"]).read_text())
+    elif a.cmd == "report":
+        from recipes import experiment
+
+        print(Path(experiment.report(a.run)["report"]).read_text())
     elif a.cmd == "latency":
         from recipes import experiment_latency
 

@@ -319,6 +319,38 @@ def run(
     return {"results": results, "checks": checks, "report": str(report)}
 
 
+def report(run_dir: str | Path) -> dict:
+    """Rewrites a run's ``report.md``, ``results.json`` and comparison figure from what the directory
+    holds: ``preset.json``, ``eval/*.json`` and the ``info`` (device, stage times, subtasks) of its
+    ``results.json``. Nothing is generated, trained or evaluated and ``data/`` is not needed: for a run
+    made before the report gained a section (e.g. the paired comparisons), or one whose eval JSONs
+    were copied from a GPU machine. ``pi05 report RUN``."""
+    from recipes import experiment_eval
+
+    run_dir = Path(run_dir)
+    preset_path = run_dir / "preset.json"
+    if not preset_path.exists():
+        raise FileNotFoundError(f"report: {run_dir} has no preset.json (is it a `pi05 run` directory?)")
+    p = Preset.from_dict(json.loads(preset_path.read_text()))
+    found = {f.stem: f for f in sorted((run_dir / "eval").glob("*.json"))}
+    if not found:
+        raise FileNotFoundError(f"report: {run_dir / 'eval'} holds no evaluation (eval/<variant>.json)")
+    old = run_dir / "results.json"
+    prev = json.loads(old.read_text()) if old.exists() else {}
+    # The variants in the order the run evaluated them (its tables' rows), then any others by name.
+    order = [v for v in prev.get("results", {}) if v in found]
+    order += [v for v in ("pi05", "random") if v in found and v not in order]
+    order += sorted(v for v in found if v not in order)
+    results = {v: json.loads(found[v].read_text()) for v in order}
+    info = prev.get("info") or {"device": "unknown (no results.json)", "stages": {}}
+    if not info.get("subtasks") and (run_dir / "subtasks.json").exists():
+        info["subtasks"] = json.loads((run_dir / "subtasks.json").read_text())
+    experiment_eval.comparison_figure(results, run_dir / "figures" / "comparison.png")
+    path = experiment_eval.write_report(run_dir, p, results, info)
+    checks = json.loads((run_dir / "results.json").read_text())["checks"]
+    return {"results": results, "checks": checks, "report": str(path)}
+
+
 def main(argv: list[str] | None = None) -> None:
     import argparse
 

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from recipes import experiment_data
+from recipes import experiment_data, experiment_paired
 from recipes.evaluate import wilson
 
 CHANCE_FOLLOW = 0.2  # language_following: five distinct items, a random first pick is right 1 in 5
@@ -508,6 +508,8 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
                 f"{lf['follow_ci95'][1]:.2f}]) vs chance {CHANCE_FOLLOW:.2f}: "
                 f"{'above' if ok else 'NOT above'} chance"
             )
+    paired, comps = experiment_paired.paired_lines(results, tasks)
+    lines += paired
     lines += grasp_lines(results, tasks)
     if info.get("subtasks"):
         lines += ["", "## Decoded subtasks (hierarchical inference, first episodes, first calls)", ""]
@@ -525,7 +527,9 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
     path = run_dir / "report.md"
     path.write_text("\n".join(lines) + "\n")
     (run_dir / "results.json").write_text(
-        json.dumps({"results": results, "checks": checks, "info": info}, indent=1, default=str)
+        json.dumps(
+            {"results": results, "checks": checks, "paired": comps, "info": info}, indent=1, default=str
+        )
     )
     return path
 

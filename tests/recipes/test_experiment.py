@@ -96,6 +96,10 @@ def test_main_job_writes_every_stage(short_run):
     assert s["n"] == 2 and 0.0 <= s["progress"] <= 1.0 and len(s["progress_per_episode"]) == 2
     report = (out / "report.md").read_text()
     assert "dishes_in_sink" in report and "random" in report and "Checks" in report
+    assert "Paired comparisons" in report  # π0.5 against each variant but random, scene by scene
+    paired = json.loads((out / "results.json").read_text())["paired"]
+    assert set(paired) == {"implicit-HL", "expert-HL"}
+    assert paired["implicit-HL"]["tasks"]["dishes_in_sink"]["n"] == 2
     post = json.loads((out / "train/pi05/posttrain/summary.json").read_text())
     assert "VI" in post["kinds"] and "CE" not in post["kinds"] and np.isfinite(post["final"]["loss"])
     pre = json.loads((out / "train/pi05/pretrain/summary.json").read_text())
@@ -110,6 +114,35 @@ def test_main_job_resumes_without_redoing_stages(short_run):
     assert again["results"] == json.loads(json.dumps(res["results"]))  # read back from eval/*.json
     assert json.loads((out / "timings.json").read_text()) == before
     assert (out / "train/pi05/posttrain/model.eqx").stat().st_mtime == mtime
+
+
+def test_report_is_rewritten_from_the_eval_jsons_alone(short_run, tmp_path):
+    """`pi05 report`: a copy holding only preset.json, eval/ and results.json gives the same report."""
+    import shutil
+
+    from recipes import cli
+
+    _p, out, res = short_run
+    run = tmp_path / "copy"
+    shutil.copytree(out / "eval", run / "eval")
+    for name in ("preset.json", "results.json"):
+        shutil.copy(out / name, run / name)
+    got = experiment.report(run)
+    assert got["results"] == json.loads(json.dumps(res["results"])) and got["checks"] == res["checks"]
+
+    def body(path):  # the header's third line names the run directory
+        return path.read_text().split("\n", 3)[3]
+
+    assert body(run / "report.md") == body(out / "report.md")
+    assert (run / "figures/comparison.png").stat().st_size > 0
+    (run / "report.md").unlink()
+    cli.main(["report", str(run)])
+    assert (run / "report.md").exists()
+    with pytest.raises(FileNotFoundError, match=r"preset\.json"):
+        experiment.report(tmp_path / "nothing")
+    shutil.rmtree(run / "eval")
+    with pytest.raises(FileNotFoundError, match="no evaluation"):
+        experiment.report(run)
 
 
 def test_evaluated_variants_are_not_trained_again(tmp_path):
