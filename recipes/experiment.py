@@ -345,6 +345,7 @@ def report(run_dir: str | Path) -> dict:
     info = prev.get("info") or {"device": "unknown (no results.json)", "stages": {}}
     if not info.get("subtasks") and (run_dir / "subtasks.json").exists():
         info["subtasks"] = json.loads((run_dir / "subtasks.json").read_text())
+    (run_dir / "figures").mkdir(exist_ok=True)
     experiment_eval.comparison_figure(results, run_dir / "figures" / "comparison.png")
     path = experiment_eval.write_report(run_dir, p, results, info)
     checks = json.loads((run_dir / "results.json").read_text())["checks"]

@@ -125,6 +125,7 @@ def test_report_is_rewritten_from_the_eval_jsons_alone(short_run, tmp_path):
     _p, out, res = short_run
     run = tmp_path / "copy"
     shutil.copytree(out / "eval", run / "eval")
+    shutil.copytree(out / "figures", run / "figures", ignore=shutil.ignore_patterns("comparison.png"))
     for name in ("preset.json", "results.json"):
         shutil.copy(out / name, run / name)
     got = experiment.report(run)
@@ -136,8 +137,11 @@ def test_report_is_rewritten_from_the_eval_jsons_alone(short_run, tmp_path):
     assert body(run / "report.md") == body(out / "report.md")
     assert (run / "figures/comparison.png").stat().st_size > 0
     (run / "report.md").unlink()
+    shutil.rmtree(run / "figures")  # the figure's folder is made; the loss curves are left out
     cli.main(["report", str(run)])
-    assert (run / "report.md").exists()
+    assert (run / "figures/comparison.png").exists() and "loss_pretrain" not in (
+        run / "report.md"
+    ).read_text()
     with pytest.raises(FileNotFoundError, match=r"preset\.json"):
         experiment.report(tmp_path / "nothing")
     shutil.rmtree(run / "eval")
