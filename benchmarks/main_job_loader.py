@@ -14,6 +14,11 @@ the last a warm one. Modes:
 - ``memo+cache``: the memo and one `pi05.data.episodes.EpisodeCache` for all sources, what `pi05 run`
   does (each source otherwise keeps its last 64 episodes and re-reads the rest).
 
+``--iterate t1,t2,p2`` then times the whole `Loader.iterate` (prefetch included) over ``--batches``
+batches after as many warm-up ones, in the memo+cache setting, for each listed pool: ``tN`` N threads,
+``pN`` N forked worker processes (`Loader.processes`). Threads share one interpreter lock; processes
+scale with the cores (session 23).
+
 A small run directory (e.g. one made with ``--data-scale 0.01``) has few distinct chunks, so its memo
 warms fast: the warm figure is what a long run reaches once every frame has been drawn once. Writes
 ``benchmarks/results/main_job_loader<tag>.json``.
@@ -54,6 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--batches", type=int, default=80)
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--tag", default="")
+    ap.add_argument("--iterate", default="", help="pools to time through Loader.iterate, e.g. t1,t2,p2")
     args = ap.parse_args(argv)
     if args.batches < 4:
         raise SystemExit(f"--batches: expected >= 4, got {args.batches}")
@@ -112,6 +118,47 @@ def main(argv: list[str] | None = None) -> dict:
             f"last {q} {r['ms_per_batch_last_quarter']:.1f} ms/batch "
             f"{r.get('fast_memo', '')} {r.get('episode_cache', '')}"
         )
+    pools = [x for x in args.iterate.split(",") if x]
+    bad = [x for x in pools if x[:1] not in ("t", "p") or not x[1:].isdigit() or int(x[1:]) < 1]
+    if bad:
+        raise SystemExit(f"--iterate: expected tN / pN (N >= 1) items, got {bad}")
+    iterate = {}
+    for pool in pools:
+        from pi05.data.episodes import EpisodeCache
+        from pi05.data.mixture import Loader
+        from pi05.fast_memo import MemoFast
+
+        tok, cache = MemoFast(fast), EpisodeCache()
+        srcs = experiment_data.sources(
+            args.run / "data",
+            meta,
+            horizon=cfg.action_horizon,
+            kinds=st.kinds,
+            weights=dict(st.weights),
+            opening_share=p.opening_share,
+            task_weights=p.task_weights,
+            episode_cache=cache,
+        )
+        base = experiment_train.make_loader(p, srcs, cfg, layout, stats, tok, st, seed=0)
+        n = int(pool[1:])
+        loader = Loader(
+            base.mixture,
+            prefetch=4,
+            workers=n if pool[0] == "t" else 1,
+            processes=n if pool[0] == "p" else 0,
+            counted=base.counted,
+            batch_transform=base.batch_transform,
+        )
+        it = loader.iterate(0)
+        for _ in range(args.batches):  # warm-up: the memo, the caches, the workers' start
+            next(it)
+        t0 = time.perf_counter()
+        for _ in range(args.batches):
+            next(it)
+        ms = 1e3 * (time.perf_counter() - t0) / args.batches
+        it.close()
+        iterate[pool] = {"ms_per_batch": ms, "fast_memo": tok.stats(), "episode_cache": cache.stats()}
+        print(f"iterate {pool:>4}: {ms:.1f} ms/batch, {args.batches} batches after {args.batches} warm-up")
     command = " ".join(["python benchmarks/main_job_loader.py", *(sys.argv[1:] if argv is None else argv)])
     out = {
         "benchmark": "main_job_loader",
@@ -124,6 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
         "batch_size": p.batch_size,
         "batches": args.batches,
         "results": results,
+        "iterate": iterate,
     }
     path = RESULTS / f"main_job_loader{args.tag}.json"
     path.write_text(json.dumps(out, indent=1))

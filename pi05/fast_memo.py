@@ -39,6 +39,7 @@ class MemoFast:
         self.fast, self.max_entries = fast, max_entries
         self._ids: dict[bytes, tuple[int, ...]] = {}
         self.hits = self.misses = 0
+        self._absorbed_entries = 0  # memo entries of worker processes (`absorb`)
 
     def __getattr__(self, name: str) -> Any:  # decode, config, save, ... of the wrapped tokenizer
         if name == "fast":  # not set yet (e.g. during unpickling): do not recurse
@@ -91,4 +92,18 @@ class MemoFast:
         return out  # type: ignore[return-value]
 
     def stats(self) -> dict[str, int]:
+        """Hits, misses and memo entries; with a loader's worker processes, totals over them all
+        (each worker's memo is its own)."""
+        return {
+            "hits": self.hits,
+            "misses": self.misses,
+            "entries": len(self._ids) + self._absorbed_entries,
+        }
+
+    def counters(self) -> dict[str, int]:  # `pi05.data.mixture.Counted`
         return {"hits": self.hits, "misses": self.misses, "entries": len(self._ids)}
+
+    def absorb(self, delta) -> None:
+        self.hits += delta.get("hits", 0)
+        self.misses += delta.get("misses", 0)
+        self._absorbed_entries += delta.get("entries", 0)

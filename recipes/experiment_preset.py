@@ -129,6 +129,11 @@ class Preset:
     # configs use 0.99); None: the last step's weights. The last step's stay in ``model_last.eqx``.
     ema_decay: float | None = None
     augment: bool = False
+    # The training loader's worker processes (`pi05.data.mixture.Loader.processes`); 0: two threads,
+    # which share one interpreter lock (enough beside a CPU train step on 2 cores); None: by the
+    # machine, none below 8 cores, else half of them up to 8 (`auto_processes`). The same batches
+    # either way.
+    loader_processes: int | None = None
     dtype: str = "float32"
     save_every: int = 200
     fast_vocab: int = 256
@@ -207,6 +212,9 @@ class Preset:
             raise ValueError(f"Preset.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"Preset.ema_decay: expected in (0, 1) or None, got {self.ema_decay!r}")
+        lp = self.loader_processes
+        if lp is not None and (isinstance(lp, bool) or not isinstance(lp, int) or lp < 0):
+            raise ValueError(f"Preset.loader_processes: expected an int >= 0 or None, got {lp!r}")
         if not 1 <= self.execute <= self.action_horizon:
             raise ValueError(f"Preset.execute: expected in [1, {self.action_horizon}], got {self.execute}")
 

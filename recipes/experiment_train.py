@@ -94,6 +94,14 @@ class FlowOnlyCounter:
         with self._lock:
             return dict(sorted(self._counts.items()))
 
+    def counters(self) -> dict[str, int]:  # `pi05.data.mixture.Counted`: a loader's worker processes
+        return self.counts()
+
+    def absorb(self, delta) -> None:
+        with self._lock:
+            for k, v in delta.items():
+                self._counts[k] = self._counts.get(k, 0) + v
+
 
 @dataclasses.dataclass(frozen=True)
 class SceneTokenize(Tokenize):
@@ -143,36 +151,47 @@ class HLFlow:
         return ex
 
 
-def make_loader(preset, sources, cfg, layout, stats, fast, stage, *, seed: int, flow_only=None):
+def make_loader(
+    preset, sources, cfg, layout, stats, fast, stage, *, seed: int, flow_only=None, episode_cache=None
+):
     """The stage's loader; ``flow_only`` (a `FlowOnlyCounter`) counts examples whose FAST targets were
-    dropped for length."""
+    dropped for length. `Preset.loader_processes` picks threads or worker processes (None: by the
+    cores, `pi05.data.mixture.auto_processes`); the counters come back from the workers."""
     from pi05.data.augment import ImagePipeline
-    from pi05.data.mixture import Loader, Mixture
+    from pi05.data.mixture import Loader, Mixture, auto_processes
     from pi05.data.transforms import Cameras, Compose, Normalize, PadTo, ToModel
 
     hl_flow = stage.flow_weight > 0
+    tokenize = SceneTokenize(
+        layout,
+        fast=fast if stage.fast_targets else None,
+        state_in_prompt=stage.state_in_prompt,
+        state_dropout=preset.state_dropout if stage.state_in_prompt else 0.0,
+        state_tasks=stage.state_tasks,
+        state_dims=stage.prompt_state_dims,
+        control_in_prompt=False,
+        hl_flow=hl_flow,
+        flow_only=flow_only if flow_only is not None else FlowOnlyCounter(),
+    )
     steps = [
         Normalize(stats),
         Cameras(cfg.cameras, cfg.vision.image_size),
         PadTo(state_dim=cfg.state_dim, action_dim=cfg.action_dim, horizon=cfg.action_horizon),
-        SceneTokenize(
-            layout,
-            fast=fast if stage.fast_targets else None,
-            state_in_prompt=stage.state_in_prompt,
-            state_dropout=preset.state_dropout if stage.state_in_prompt else 0.0,
-            state_tasks=stage.state_tasks,
-            state_dims=stage.prompt_state_dims,
-            control_in_prompt=False,
-            hl_flow=hl_flow,
-            flow_only=flow_only if flow_only is not None else FlowOnlyCounter(),
-        ),
+        tokenize,
         ToModel(),
     ]
     if hl_flow:
         steps.append(HLFlow())
     mixture = Mixture(sources, batch_size=preset.batch_size, seed=seed, transform=Compose(steps))
+    counted = [tokenize.flow_only, *(c for c in (fast, episode_cache) if hasattr(c, "absorb"))]
+    procs = auto_processes() if preset.loader_processes is None else preset.loader_processes
     return Loader(
-        mixture, prefetch=4, workers=2, batch_transform=ImagePipeline(augment=preset.augment, seed=seed)
+        mixture,
+        prefetch=4,
+        workers=2,
+        processes=procs,
+        counted=counted,
+        batch_transform=ImagePipeline(augment=preset.augment, seed=seed),
     )
 
 
@@ -194,7 +213,18 @@ def stage_loader(
         episode_cache=episode_cache,
     )
     layout = prompt_layout(preset)
-    return make_loader(preset, srcs, cfg, layout, stats, fast, stage, seed=preset.seed, flow_only=flow_only)
+    return make_loader(
+        preset,
+        srcs,
+        cfg,
+        layout,
+        stats,
+        fast,
+        stage,
+        seed=preset.seed,
+        flow_only=flow_only,
+        episode_cache=episode_cache,
+    )
 
 
 def train_stage(

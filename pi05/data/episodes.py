@@ -36,6 +36,9 @@ class DataError(ValueError):
         super().__init__(f"{where}: {problem}")
         self.where, self.problem = where, problem
 
+    def __reduce__(self):  # pickled whole: a loader's worker process raises it in the parent
+        return DataError, (self.where, self.problem)
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
 class Episode:
@@ -215,6 +218,7 @@ class EpisodeCache:
         self._owners: dict[Any, Any] = {}  # key -> episodes: an id key is never reused while we live
         self._lock = threading.Lock()
         self.hits = self.misses = 0
+        self._absorbed = {"episodes": 0, "bytes": 0}  # held by worker processes (`absorb`)
 
     def key(self, episodes: Any) -> Any:
         """The cache key of a sequence of episodes: its folder (`EpisodeDir.root`), else its identity."""
@@ -239,7 +243,23 @@ class EpisodeCache:
         return ep
 
     def stats(self) -> dict[str, int]:
+        """With a loader's worker processes, totals over them all (each worker holds its own copy)."""
+        return {
+            "hits": self.hits,
+            "misses": self.misses,
+            "episodes": len(self._items) + self._absorbed["episodes"],
+            "bytes": self.bytes + self._absorbed["bytes"],
+        }
+
+    def counters(self) -> dict[str, int]:  # `pi05.data.mixture.Counted`
         return {"hits": self.hits, "misses": self.misses, "episodes": len(self._items), "bytes": self.bytes}
+
+    def absorb(self, delta) -> None:
+        with self._lock:
+            self.hits += delta.get("hits", 0)
+            self.misses += delta.get("misses", 0)
+            for k in ("episodes", "bytes"):
+                self._absorbed[k] += delta.get(k, 0)
 
 
 class CachedEpisodes:

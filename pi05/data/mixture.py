@@ -6,16 +6,24 @@ by weight with ``default_rng([seed, step])``, and each example gets its own gene
 depend on thread scheduling or on where a run was resumed: the loader's state reduces to the step
 plus the running tally of what was drawn (reported in metrics and kept in checkpoints).
 
-``Loader.iterate(start)`` keeps ``prefetch`` batches in flight on a thread pool (numpy decoding,
-PNG / video decoding and the per-example transforms release the GIL for most of their time), and
-applies an optional batch transform (the JAX image augmentation) in the consumer thread.
+``Loader.iterate(start)`` keeps ``prefetch`` batches in flight on a thread pool, or with
+``processes=N`` on N forked worker processes, and applies an optional batch transform (the JAX image
+augmentation) in the consumer thread. Threads share one interpreter lock: the per-example transforms
+(tokenising, FAST encoding, padding) hold it most of the time, so on 2 cores 2 threads are no faster
+than 1 (`benchmarks/main_job_loader.py --workers`). Processes scale with the cores; each keeps its own
+copy of the mixture (forked, so nothing is pickled but the batches coming back) with its own caches.
+The workers run numpy only, never JAX, which is what makes forking a process that has started JAX
+safe. Both give the same batches: ``batch(step)`` depends on ``(seed, step)`` alone.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import multiprocessing
+import os
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -126,11 +134,51 @@ class Mixture:
         return collate(examples, where)
 
 
+@runtime_checkable
+class Counted(Protocol):
+    """Something the transforms count into (a memo's hits, a cache's bytes, dropped targets): in a
+    worker process it counts into the worker's copy, so the loader brings the increments back."""
+
+    def counters(self) -> dict[str, int]: ...  # cumulative counts, all additive
+
+    def absorb(self, delta: Mapping[str, int]) -> None: ...  # add a worker's increments
+
+
+# A forked worker's copies of the loader's mixture and counted objects, and their last counts.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(mixture: Mixture, counted: Sequence[Counted]) -> None:
+    _WORKER.update(mixture=mixture, counted=list(counted), last=[dict(c.counters()) for c in counted])
+
+
+def _produce_in_worker(step: int) -> tuple[dict[str, Any], np.ndarray, list[dict[str, int]]]:
+    mixture = _WORKER["mixture"]
+    batch, drawn = mixture.batch(step), mixture.draw(step)
+    deltas = []
+    for i, c in enumerate(_WORKER["counted"]):
+        now, last = c.counters(), _WORKER["last"][i]
+        deltas.append({k: v - last.get(k, 0) for k, v in now.items() if v != last.get(k, 0)})
+        _WORKER["last"][i] = dict(now)
+    return batch, drawn, deltas
+
+
+def auto_processes(cores: int | None = None) -> int:
+    """Worker processes for a machine with ``cores`` usable cores (default: this process's): none
+    below 8 cores (the training step needs them; threads do), else half of them, at most 8."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return 0 if cores < 8 else min(8, cores // 2)
+
+
 class Loader:
-    """Streams ``mixture.batch(step)`` for step = start, start + 1, ... with thread-pool prefetch.
+    """Streams ``mixture.batch(step)`` for step = start, start + 1, ... with prefetch on ``workers``
+    threads, or on ``processes`` forked worker processes when > 0 (module docstring).
 
     Implements the ``pi05.train.loop.Loader`` protocol. ``batch_transform(batch, step)`` runs on the
     consumer side (JAX augmentation). ``state()`` holds the per-source tally of consumed examples.
+    ``counted``: the `Counted` objects the transforms count into; with processes, each batch brings
+    back its worker's increments, so their counts are the totals over all workers.
     """
 
     def __init__(
@@ -139,9 +187,21 @@ class Loader:
         *,
         prefetch: int = 4,
         workers: int = 2,
+        processes: int = 0,
+        counted: Sequence[Counted] = (),
         batch_transform: Callable[[dict[str, Any], int], dict[str, Any]] | None = None,
     ):
+        if processes < 0:
+            raise ValueError(f"Loader.processes: expected >= 0 (0: threads), got {processes}")
+        if processes and "fork" not in multiprocessing.get_all_start_methods():
+            raise ValueError(
+                f"Loader.processes={processes}: worker processes are forked, and this platform has no "
+                "fork start method; use processes=0 (threads)"
+            )
         self.mixture, self.prefetch, self.workers = mixture, max(prefetch, 1), max(workers, 1)
+        self.processes, self.counted = processes, list(counted)
+        # Processes only pay off with a batch per worker in flight.
+        self.prefetch = max(self.prefetch, 2 * processes)
         self.batch_transform = batch_transform
         self.counts = dict.fromkeys(mixture.names, 0)
 
@@ -162,19 +222,38 @@ class Loader:
             )
         self.counts = {k: int(counts.get(k, 0)) for k in self.counts}
 
-    def _produce(self, step: int) -> tuple[dict[str, Any], np.ndarray]:
-        return self.mixture.batch(step), self.mixture.draw(step)
+    def _produce(self, step: int) -> tuple[dict[str, Any], np.ndarray, list[dict[str, int]]]:
+        return self.mixture.batch(step), self.mixture.draw(step), []  # threads count in place
+
+    def _pool(self) -> tuple[cf.Executor, Callable[[int], tuple]]:
+        if not self.processes:
+            return cf.ThreadPoolExecutor(self.workers, thread_name_prefix="pi05-data"), self._produce
+        pool = cf.ProcessPoolExecutor(
+            self.processes,
+            mp_context=multiprocessing.get_context("fork"),
+            initializer=_init_worker,
+            initargs=(self.mixture, self.counted),  # inherited by the fork, not pickled
+        )
+        return pool, _produce_in_worker
 
     def iterate(self, start_step: int) -> Iterator[tuple[int, dict[str, Any]]]:
-        with cf.ThreadPoolExecutor(self.workers, thread_name_prefix="pi05-data") as pool:
+        pool, produce = self._pool()
+        with pool:
             pending: dict[int, cf.Future] = {}
             step = start_step
             try:
                 while True:
-                    for s in range(step, step + self.prefetch):
-                        if s not in pending:
-                            pending[s] = pool.submit(self._produce, s)
-                    batch, drawn = pending.pop(step).result()
+                    with warnings.catch_warnings():
+                        # The fork happens at the first submit; JAX and Python warn about forking a
+                        # threaded process. The workers never touch JAX (module docstring).
+                        warnings.filterwarnings("ignore", message=r".*fork\(\).*")
+                        for s in range(step, step + self.prefetch):
+                            if s not in pending:
+                                pending[s] = pool.submit(produce, s)
+                    batch, drawn, deltas = pending.pop(step).result()
+                    for c, d in zip(self.counted, deltas, strict=False):
+                        if d:
+                            c.absorb(d)
                     if self.batch_transform is not None:
                         batch = self.batch_transform(batch, step)
                     for idx in drawn:

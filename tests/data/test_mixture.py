@@ -165,3 +165,75 @@ def test_episode_cache_is_safe_across_loader_threads():
         sys.setswitchinterval(old)
     assert all(len(r) == 3000 for r in results)
     assert len(ds._cache) <= 2
+
+
+class _Count:
+    """A `Counted` that the transform counts into: examples seen per source."""
+
+    def __init__(self):
+        self.n: dict[str, int] = {}
+
+    def __call__(self, ex, rng):
+        self.n[ex["source"]] = self.n.get(ex["source"], 0) + 1
+        return ex
+
+    def counters(self):
+        return dict(self.n)
+
+    def absorb(self, delta):
+        for k, v in delta.items():
+            self.n[k] = self.n.get(k, 0) + v
+
+
+def test_worker_processes_give_the_thread_loaders_batches_and_counts():
+    """`Loader(processes=2)`: forked workers, the same batches as threads (batch(step) is pure), resumed
+    at any step, and the transforms' counts come back from the workers."""
+    srcs = synthetic.sources(horizon=4, episodes=2, kinds=("MM", "WD"))
+    count = _Count()
+    tf = Compose(
+        [count, Cameras(["base_0_rgb", "left_wrist_0_rgb"], 16), PadTo(state_dim=6, action_dim=4, horizon=4)]
+    )
+    mix = Mixture(srcs, batch_size=4, seed=0, transform=tf)
+    procs = Loader(mix, prefetch=2, processes=2, counted=[count])
+    assert procs.prefetch == 4  # a batch per worker in flight, and one more each
+    got = []
+    for step, batch in procs.iterate(3):
+        got.append((step, batch))
+        if step == 8:
+            break
+    assert [s for s, _ in got] == list(range(3, 9))
+    for s, b in got:
+        ref = mix.batch(s)  # in this process: counts 4 more
+        np.testing.assert_array_equal(b["actions"], ref["actions"])
+        np.testing.assert_array_equal(b["images"]["base_0_rgb"], ref["images"]["base_0_rgb"])
+    assert sum(procs.state()["counts"].values()) == 6 * 4
+    # the workers computed the 6 consumed batches and up to 4 prefetched ones; this process the 6 refs
+    seen = sum(count.n.values())
+    assert 6 * 4 + 6 * 4 <= seen <= 6 * 4 + 10 * 4, count.n
+    threads = Loader(mix, prefetch=2, workers=2)
+    for step, _ in threads.iterate(3):
+        if step == 8:
+            break
+    assert procs.state() == threads.state()  # the same tally of drawn sources
+    with pytest.raises(ValueError, match="processes"):
+        Loader(mix, processes=-1)
+
+
+def test_a_workers_data_error_reaches_the_consumer_with_its_origin():
+    bad = RobotDataset(
+        [_ep(actions=np.zeros((5, 9), np.float32), where="bad-episode")], horizon=2, name="bad"
+    )
+    mix = Mixture(
+        [Source(kind=Kind.CE, name="bad", weight=1, dataset=bad)],
+        batch_size=2,
+        transform=PadTo(state_dim=4, action_dim=4, horizon=2),
+    )
+    with pytest.raises(DataError, match=r"source 'bad' \(CE\): bad-episode#t=\d: action dim 9") as err:
+        next(Loader(mix, processes=1).iterate(0))
+    assert err.value.where.startswith("source 'bad'") and "action dim 9" in err.value.problem
+
+
+def test_auto_processes_by_cores():
+    from pi05.data.mixture import auto_processes
+
+    assert [auto_processes(c) for c in (1, 2, 7, 8, 16, 64)] == [0, 0, 0, 4, 8, 8]

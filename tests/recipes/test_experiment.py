@@ -37,6 +37,8 @@ def short_run(tmp_path_factory):
         pretrain_steps=2,
         posttrain_steps=2,
         batch_size=4,
+        # Worker processes (a 2-core CPU gets threads by default): the forked loader runs here.
+        loader_processes=2,
     )
     out = tmp_path_factory.mktemp("run")
     return p, out, experiment.run(p, out, COMPARE, progress=False, video=False)
@@ -104,6 +106,8 @@ def test_main_job_writes_every_stage(short_run):
     assert "VI" in post["kinds"] and "CE" not in post["kinds"] and np.isfinite(post["final"]["loss"])
     pre = json.loads((out / "train/pi05/pretrain/summary.json").read_text())
     assert np.isfinite(pre["final"]["loss"]) and pre["final"]["flow"] >= 0
+    # The workers' counts came back: this process drew no example itself.
+    assert pre["fast_memo"]["misses"] > 0 and pre["episode_cache"]["misses"] > 0, pre
 
 
 def test_main_job_resumes_without_redoing_stages(short_run):
