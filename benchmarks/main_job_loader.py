@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
     if bad:
         raise SystemExit(f"--modes: expected some of {list(MODES)}, got {bad}")
     from pi05 import fast as fast_mod
-    from recipes import experiment, experiment_data, experiment_train
+    from recipes import experiment, experiment_train
 
     if args.preset == "run":
         p = experiment.Preset.from_dict(json.loads((args.run / "preset.json").read_text()))
@@ -79,11 +79,9 @@ def main(argv: list[str] | None = None) -> dict:
     fast = fast_mod.load(args.run / "tokenizers" / "fast")
     st = experiment._stage_for(experiment.variant("pi05"), args.stage, p)
     cfg = experiment_train.model_config(p)
-    layout = experiment_train.prompt_layout(p)
     results = {}
     q = args.batches // 4
     for mode in modes:
-        extra: dict = {"task_weights": p.task_weights}
         tok, cache = fast, None
         if mode != "plain":
             from pi05.fast_memo import MemoFast
@@ -92,18 +90,11 @@ def main(argv: list[str] | None = None) -> dict:
         if mode == "memo+cache":
             from pi05.data.episodes import EpisodeCache
 
-            cache = extra["episode_cache"] = EpisodeCache()
+            cache = EpisodeCache()
         # fresh sources per mode: no episode cache carries over from the mode before
-        srcs = experiment_data.sources(
-            args.run / "data",
-            meta,
-            horizon=cfg.action_horizon,
-            kinds=st.kinds,
-            weights=dict(st.weights),
-            opening_share=p.opening_share,
-            **extra,
-        )
-        mix = experiment_train.make_loader(p, srcs, cfg, layout, stats, tok, st, seed=0).mixture
+        mix = experiment_train.stage_loader(
+            p, st, cfg, args.run / "data", meta, stats, tok, episode_cache=cache
+        ).mixture
         ts = time_batches(mix, args.batches)
         r = results[mode] = {
             "ms_per_batch_first_quarter": 1e3 * sum(ts[:q]) / q,
@@ -129,17 +120,9 @@ def main(argv: list[str] | None = None) -> dict:
         from pi05.fast_memo import MemoFast
 
         tok, cache = MemoFast(fast), EpisodeCache()
-        srcs = experiment_data.sources(
-            args.run / "data",
-            meta,
-            horizon=cfg.action_horizon,
-            kinds=st.kinds,
-            weights=dict(st.weights),
-            opening_share=p.opening_share,
-            task_weights=p.task_weights,
-            episode_cache=cache,
+        base = experiment_train.stage_loader(
+            p, st, cfg, args.run / "data", meta, stats, tok, episode_cache=cache
         )
-        base = experiment_train.make_loader(p, srcs, cfg, layout, stats, tok, st, seed=0)
         n = int(pool[1:])
         loader = Loader(
             base.mixture,
