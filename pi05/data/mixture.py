@@ -10,8 +10,9 @@ plus the running tally of what was drawn (reported in metrics and kept in checkp
 ``processes=N`` on N forked worker processes, and applies an optional batch transform (the JAX image
 augmentation) in the consumer thread. Threads share one interpreter lock: the per-example transforms
 (tokenising, FAST encoding, padding) hold it most of the time, so on 2 cores 2 threads are no faster
-than 1 (`benchmarks/main_job_loader.py --iterate t1,t2,p2`). Processes scale with the cores; each keeps its own
-copy of the mixture (forked, so nothing is pickled but the batches coming back) with its own caches.
+than 1 (`benchmarks/main_job_loader.py --iterate t1,t2,p2`). Processes scale with the cores; each
+keeps its own copy of the mixture (forked, so nothing is pickled but the batches coming back) with its
+own caches.
 The workers run numpy only, never JAX, which is what makes forking a process that has started JAX
 safe. Both give the same batches: ``batch(step)`` depends on ``(seed, step)`` alone.
 """
