@@ -9,7 +9,9 @@ percentile-bootstrap 95 % CI over the scenes and the scenes each variant wins; `
 ``"ahead"`` (the CI above 0), ``"behind"`` (below 0) or ``"tie"``.
 
 The report's "Paired comparisons" section compares π0.5 with every other variant but random this way
-(README "main job": π0.5 ≥ π0 on the `small` preset).
+(README "main job": π0.5 ≥ π0 on the `small` preset). `compare_runs` / ``python -m
+recipes.experiment_paired A:B ...`` compares one variant across runs evaluated on the same scenes
+(e.g. a run's EMA weights against a copy evaluated with its last step's), pooled over the pairs.
 """
 
 from __future__ import annotations
@@ -135,3 +137,59 @@ def paired_lines(results: dict[str, dict[str, dict]], tasks: list[str], main: st
         lines.append(f"| {v} | " + " | ".join(cells) + f" | {_fmt(c['mean'], 3)} | {word[c['verdict']]} |")
     lines += ["", "(n:m): scenes where the first variant scores more : less."]
     return lines, comps
+
+
+def compare_runs(pairs: list[tuple[str, str]], variant: str = "pi05") -> dict[str, Any]:
+    """``variant`` of run A minus that of run B, for each (A, B) pair of run directories evaluated on
+    the same scenes (e.g. a run and a copy evaluated with other weights), the pairs' scenes pooled
+    per task. Pooling treats the pairs' scenes as one sample: it leaves out the spread between
+    training runs (seeds), which the per-pair rows show."""
+    import json
+    from pathlib import Path
+
+    if not pairs:
+        raise ValueError("compare_runs: expected at least one (run A, run B) pair")
+    pooled_a: dict[str, list[float]] = {}
+    pooled_b: dict[str, list[float]] = {}
+    rows = {}
+    for a, b in pairs:
+        res = []
+        for run in (a, b):
+            path = Path(run) / "eval" / f"{variant}.json"
+            if not path.exists():
+                raise FileNotFoundError(f"compare_runs: {path} does not exist (variant {variant!r})")
+            res.append(json.loads(path.read_text()))
+        rows[f"{a} - {b}"] = paired_difference(res[0], res[1], names=(a, b))
+        for t in sorted(set(res[0]) & set(res[1])):
+            pooled_a.setdefault(t, []).extend(res[0][t]["progress_per_episode"])
+            pooled_b.setdefault(t, []).extend(res[1][t]["progress_per_episode"])
+    out: dict[str, Any] = {"pairs": rows}
+    if len(pairs) > 1:
+        pa, pb = ({t: {"progress_per_episode": v} for t, v in d.items()} for d in (pooled_a, pooled_b))
+        out["pooled"] = paired_difference(pa, pb, names=("A", "B"))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m recipes.experiment_paired A:B [A2:B2 ...] [--variant pi05]``: the paired table."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m recipes.experiment_paired", description=main.__doc__)
+    ap.add_argument("pairs", nargs="+", metavar="RUN_A:RUN_B")
+    ap.add_argument("--variant", default="pi05")
+    a = ap.parse_args(argv)
+    bad = [p for p in a.pairs if p.count(":") != 1]
+    if bad:
+        ap.error(f"pairs: expected RUN_A:RUN_B, got {bad}")
+    got = compare_runs([tuple(p.split(":")) for p in a.pairs], a.variant)  # type: ignore[misc]
+    rows = {**got["pairs"], **({"pooled": got["pooled"]} if "pooled" in got else {})}
+    tasks = sorted({t for c in rows.values() for t in c["tasks"]})
+    print("| A - B | " + " | ".join(tasks) + " | mean over tasks | verdict |")
+    print("|---|" + "---|" * (len(tasks) + 2))
+    for name, c in rows.items():
+        cells = [_fmt(c["tasks"][t]) if t in c["tasks"] else "–" for t in tasks]
+        print(f"| {name} | " + " | ".join(cells) + f" | {_fmt(c['mean'], 3)} | {c['verdict']} |")
+
+
+if __name__ == "__main__":
+    main()

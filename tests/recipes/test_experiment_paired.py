@@ -82,3 +82,29 @@ def test_report_section_skips_random_and_the_main_variant():
     assert "+1.00 [+1.00, +1.00] (2:0)" in row and row.endswith("pi05 ahead |")
     assert ep.paired_lines({"random": res["random"]}, ["x"]) == ([], {})
     assert ep.paired_lines({"pi05": res["pi05"], "random": res["random"]}, ["x"]) == ([], {})
+
+
+def _run(root, name, **per_task):
+    import json
+
+    d = root / name / "eval"
+    d.mkdir(parents=True)
+    (d / "pi05.json").write_text(json.dumps(_res(**per_task)))
+    return str(root / name)
+
+
+def test_compare_runs_pools_the_pairs_and_prints_a_table(tmp_path, capsys):
+    a1, b1 = _run(tmp_path, "a1", x=[1.0, 0.5]), _run(tmp_path, "b1", x=[0.5, 0.5])
+    a2, b2 = _run(tmp_path, "a2", x=[0.0, 1.0, 1.0]), _run(tmp_path, "b2", x=[0.0, 0.5, 0.5])
+    got = ep.compare_runs([(a1, b1), (a2, b2)])
+    assert got["pairs"][f"{a1} - {b1}"]["tasks"]["x"]["diff"] == pytest.approx(0.25)
+    pooled = got["pooled"]["tasks"]["x"]
+    assert pooled["n"] == 5 and pooled["diff"] == pytest.approx(1.5 / 5) and pooled["wins"] == 3
+    assert "pooled" not in ep.compare_runs([(a1, b1)])
+    ep.main([f"{a1}:{b1}", f"{a2}:{b2}"])
+    out = capsys.readouterr().out
+    assert out.count("\n") == 5 and "| pooled | +0.30" in out
+    with pytest.raises(FileNotFoundError, match=r"pi0\.json"):
+        ep.compare_runs([(a1, b1)], variant="pi0")
+    with pytest.raises(SystemExit):
+        ep.main([a1])  # not A:B
