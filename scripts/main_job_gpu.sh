@@ -9,8 +9,10 @@
 # benchmarks/device_sim_env.sh, which installs MuJoCo from them). The run stops itself after LIMIT_S
 # seconds (a device call is capped at 600 s); its stages are resumable and runs/ is ignored by git, so
 # the next call on the same warm machine goes on from the last finished stage or training checkpoint. Whatever the run has
-# written that is small (report, results, timings, figures, eval JSON, loss logs) is copied to $OUT
-# after every call, finished or not, with the log.
+# written that is small (report, results, timings, figures, eval JSON, loss logs) goes to $OUT after
+# every call, finished or not, with the log: report.md, results.json, timings.json and the log as
+# files, and everything in one run_files.tgz (a call brings back at most 8 files; session 23's lost
+# its figures to that limit). Unpack it here with `tar xzf run_files.tgz -C DIR`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 limit=${1:?usage: main_job_gpu.sh LIMIT_S [pi05 run args...]}
@@ -32,7 +34,10 @@ else
   echo "== main job exit $status"
 fi
 if [ -n "${OUT:-}" ]; then
-  (cd "$out_dir" && find . -maxdepth 4 -path ./data -prune -o \( -name '*.json' -o -name '*.md' -o -name '*.png' -o -name '*.gif' \
-    -o -name '*.txt' -o -name '*.csv' \) -size -4M -print0 | xargs -0 -r cp --parents -t "$OUT")
+  (cd "$out_dir" && find . -maxdepth 4 -path ./data -prune -o \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.png' -o -name '*.gif' \
+    -o -name '*.txt' -o -name '*.csv' \) -size -4M -print0 | tar czf "$OUT/run_files.tgz" --null -T -)
+  for f in report.md results.json timings.json gpu_log.txt; do
+    [ -f "$out_dir/$f" ] && cp "$out_dir/$f" "$OUT/"
+  done
 fi
 exit $status
