@@ -9,12 +9,15 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Session 21: the current code re-measured (no GPU call
-# since session 19), on whichever card the call gets, and a fresh kernel profile (session 8's is the last):
-#   (session 19: inference_gpu_s19{,_tga,_cudnn,_cublas}, H200: compiler settings, none faster than the
-#   default; sessions 17-18: train_step_full_gpu_s17_*, _s18_*. Retag the steps below before the next call.)
-#   1. inference_gpu_s21: sample_actions at batch 1 and 8 and hierarchical infer, unrolled        (~200 s)
-#   2. profile_gpu_s21: sample_actions and prefill, kernels by kind                              (~150 s)
+# Steps (results in benchmarks/results/<name>.json). Session 24: where the batch-1 call idles, and the
+# flow step's GEMMs against a split-K Pallas kernel (pi05.nn.skinny):
+#   (session 21: inference_gpu_s21, profile_gpu_s21; session 19: compiler settings, none faster; sessions
+#   17-18: train_step_full_gpu_s17_*, _s18_*. Retag the steps below before the next call.)
+#   1. flow_kernels_gpu_s24: the four expert GEMM shapes x 18 layers, XLA vs the kernel's config sweep,
+#      and one 18-layer flow step with each                                                      (~150 s)
+#   2. flow_kernels_gpu_s24_exh: XLA's GEMMs under --xla_gpu_exhaustive_tiling_search (split-K tilings
+#      included in the autotuner's search)                                                       (~90 s)
+#   3. profile_gpu_s24: sample_actions and prefill, kernels by kind and the device timeline's gaps  (~200 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -38,6 +41,8 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step inference_gpu_s21 200 python benchmarks/inference.py --unroll --batches 1,8 --tag _s21
-step profile_gpu_s21 150 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s21
+step flow_kernels_gpu_s24 150 python benchmarks/flow_kernels.py --tag _s24
+step flow_kernels_gpu_s24_exh 90 env XLA_FLAGS=--xla_gpu_exhaustive_tiling_search=true \
+  python benchmarks/flow_kernels.py --xla-only --tag _s24_exh
+step profile_gpu_s24 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s24
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

@@ -62,7 +62,7 @@ def device_events(trace_dir: Path) -> tuple[list[tuple[str, float]], list[str]]:
     if not files:
         raise FileNotFoundError(f"no .xplane.pb under {trace_dir}")
     data = jax.profiler.ProfileData.from_file(str(files[-1]))
-    streams, ops, lines = [], [], []
+    streams, ops, lines, timed = [], [], [], []
     on_cpu = not any(plane.name.startswith("/device:") for plane in data.planes)
     for plane in data.planes:
         if on_cpu and plane.name == "/host:CPU":
@@ -86,9 +86,53 @@ def device_events(trace_dir: Path) -> tuple[list[tuple[str, float]], list[str]]:
             evs = [(ev.name, ev.duration_ns / 1e3) for ev in line.events]
             if line.name.startswith("Stream"):
                 streams += evs
+                timed += [(ev.start_ns, ev.duration_ns, ev.name) for ev in line.events]
             elif line.name == "XLA Ops":
                 ops += evs
+    device_events.timed = timed  # (start ns, duration ns, name) on the stream lines, for `timeline`
     return streams or ops, lines
+
+
+def timeline(timed: list[tuple[float, float, str]], calls: int, top: int = 8) -> dict:
+    """Where a call's device sits idle: the traced kernels in start order, split into ``calls`` equal
+    runs, and per call the span (first start to last end), the idle time between kernels by size
+    and the largest gaps with the kernels on either side (a host sync or a slow launch shows here)."""
+    if not timed or calls < 1:
+        return {}
+    ev = sorted(timed)
+    k = len(ev) // calls
+    spans, idle = [], collections.Counter()
+    gaps = []
+    for c in range(calls):
+        run = ev[c * k : (c + 1) * k]
+        end = run[0][0] + run[0][1]
+        spans.append((max(s + d for s, d, _ in run) - run[0][0]) / 1e6)
+        for (s0, d0, n0), (s1, d1, n1) in zip(run, run[1:]):
+            g = (s1 - max(end, s0 + d0)) / 1e3  # µs with no kernel running
+            end = max(end, s1 + d1)
+            if g <= 0:
+                continue
+            b = "<2us" if g < 2 else "2-10us" if g < 10 else "10-100us" if g < 100 else ">100us"
+            idle[b] += g / calls / 1e3
+            if g >= 10:
+                gaps.append((g, n0[:60], n1[:60]))
+    gaps.sort(reverse=True)
+    return {
+        "span_ms": sorted(spans)[len(spans) // 2],
+        "idle_ms_by_gap": dict(idle),
+        "largest_gaps": [{"us": round(g, 1), "after": a, "before": b} for g, a, b in gaps[:top]],
+    }
+
+
+def dispatch_ms(fn, args, calls: int = 20) -> float:
+    """Median host time for a call to return (not synchronised): argument handling and launch."""
+    ts = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        ts.append((time.perf_counter() - t0) * 1e3)
+        common.sync(out)
+    return sorted(ts)[len(ts) // 2]
 
 
 def profile(fn, args, calls: int) -> dict:
@@ -103,7 +147,10 @@ def profile(fn, args, calls: int) -> dict:
             for _ in range(calls):
                 common.sync(fn(*args))
         events, lines = device_events(Path(d))
-    return summarise(events, lines, calls, wall)
+    r = summarise(events, lines, calls, wall)
+    r["timeline"] = timeline(getattr(device_events, "timed", []), calls)
+    r["dispatch_ms"] = dispatch_ms(fn, args)
+    return r
 
 
 def summarise(events: list[tuple[str, float]], lines: list[str], calls: int, wall_ms: float) -> dict:
@@ -136,6 +183,14 @@ def show(name: str, r: dict) -> None:
         f"{r['kernels_per_call']:.0f} kernels/call",
         flush=True,
     )
+    tl = r.get("timeline") or {}
+    if tl:
+        print(
+            f"   device span {tl['span_ms']:.2f} ms/call, host dispatch {r.get('dispatch_ms', float('nan')):.2f} ms; "
+            "idle between kernels: " + ", ".join(f"{k} {v:.2f} ms" for k, v in tl["idle_ms_by_gap"].items())
+        )
+        for g in tl["largest_gaps"][:5]:
+            print(f"   gap {g['us']:8.1f} us  after {g['after']}  before {g['before']}")
     print("   by kind: " + ", ".join(f"{k} {v:.2f} ms" for k, v in r["by_kind_ms"].items()))
     copies = r.get("weight_copies") or {}
     print(
