@@ -16,7 +16,9 @@ from __future__ import annotations
 import argparse
 import functools
 import itertools
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,8 +29,10 @@ from pi05.nn.skinny import skinny_partials
 
 try:
     from benchmarks import common
+    from benchmarks import profile as bprofile
 except ImportError:  # run as a script
     import common  # type: ignore[no-redef]
+    import profile as bprofile  # type: ignore[no-redef]  # benchmarks/profile.py (first on sys.path)
 
 ROWS, LAYERS, WIDTH, MLP, HEADS, HEAD_DIM, PREFIX = 50, 18, 1024, 4096, 8, 256, 968
 SHAPES = {  # the expert's GEMMs per layer: (K, N)
@@ -37,6 +41,20 @@ SHAPES = {  # the expert's GEMMs per layer: (K, N)
     "gate_up": (WIDTH, 2 * MLP),
     "down": (MLP, WIDTH),
 }
+
+
+def device_us(fn, args, calls: int = 3) -> float:
+    """Device time per call (µs): the kernels' durations in a trace of `calls` calls, summed.
+
+    Wall time would mostly measure the launch of a call this small (~0.4 ms for 18 GEMMs)."""
+    for _ in range(2):
+        common.sync(fn(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(calls):
+                common.sync(fn(*args))
+        events, _ = bprofile.device_events(Path(d))
+    return sum(us for _, us in events) / calls
 
 
 def weights(k: int, n: int, layers: int, seed: int = 0) -> list:
@@ -56,6 +74,11 @@ def kernel_mm(cfg, interpret):
 
 def gemm_chain(mm):
     return jax.jit(lambda x, ws: [mm(x, w).astype(x.dtype) for w in ws])
+
+
+def kernel_chain(cfg, interpret):
+    """The kernel's float32 partials as they come (in a layer XLA adds them inside the next fusion)."""
+    return jax.jit(lambda x, ws: [skinny_partials(x, w, interpret=interpret, **cfg) for w in ws])
 
 
 def configs(quick: bool):
@@ -129,21 +152,24 @@ def main():
     x = jr.normal(jr.key(9), (ROWS, 4096), jnp.bfloat16)
     res = {"ceilings": ceil, "rows": ROWS, "layers": layers, "gemm": {}, "step": {}}
     timeit = functools.partial(common.timeit, iters=args.iters)
+
+    def measure(fn, *a) -> float:  # µs per call: device time on a GPU, else wall (min)
+        return device_us(fn, a) if on_gpu else timeit(fn, *a)["min_ms"] * 1e3
     best = {}
     for name, (k, n) in SHAPES.items():
         ws, xk = weights(k, n, layers), x[:, :k]
         floor_us = k * n * 2 / (bw * 1e12) * 1e6
-        t = timeit(gemm_chain(xla_mm), xk, ws)
-        row = {"floor_us": floor_us, "xla_us": t["min_ms"] * 1e3 / layers, "kernel": []}
+        t = measure(gemm_chain(xla_mm), xk, ws)
+        row = {"floor_us": floor_us, "xla_us": t / layers, "kernel": []}
         print(f"{name:8s} ({k}x{n}): floor {floor_us:.2f} us, XLA {row['xla_us']:.2f} us/GEMM", flush=True)
         if not args.xla_only:
             for cfg in (c for c in configs(args.quick) if fits(c, k, n)):
                 try:
-                    tk = timeit(gemm_chain(kernel_mm(cfg, interpret)), xk, ws)
+                    tk = measure(kernel_chain(cfg, interpret), xk, ws)
                 except Exception as e:  # a config Triton cannot compile: record it, go on
                     row["kernel"].append({**cfg, "error": str(e).splitlines()[0][:200]})
                     continue
-                row["kernel"].append({**cfg, "us": tk["min_ms"] * 1e3 / layers})
+                row["kernel"].append({**cfg, "us": tk / layers})
             ok = [c for c in row["kernel"] if "us" in c]
             if ok:
                 b = min(ok, key=lambda c: c["us"])
@@ -176,9 +202,14 @@ def main():
         f = f.lower(xs, params, mods, caches, cos, sin).compile()
         c_s = time.perf_counter() - t0
         t = timeit(f, xs, params, mods, caches, cos, sin)
+        dev = measure(f, xs, params, mods, caches, cos, sin) / 1e3
         outs[vname] = f(xs, params, mods, caches, cos, sin)
-        res["step"][vname] = {"median_ms": t["median_ms"], "min_ms": t["min_ms"], "compile_s": c_s}
-        print(f"flow step ({layers} layers), {vname}: median {t['median_ms']:.3f} ms, min {t['min_ms']:.3f} ms", flush=True)
+        res["step"][vname] = {"median_ms": t["median_ms"], "min_ms": t["min_ms"], "device_ms": dev, "compile_s": c_s}
+        print(
+            f"flow step ({layers} layers), {vname}: device {dev:.3f} ms, wall median {t['median_ms']:.3f} ms, "
+            f"min {t['min_ms']:.3f} ms",
+            flush=True,
+        )
     if "kernel" in outs:
         d = jnp.abs(outs["kernel"].astype(jnp.float32) - outs["xla"].astype(jnp.float32))
         res["step"]["max_abs_diff"] = float(d.max())

@@ -41,8 +41,8 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step flow_kernels_gpu_s24 150 python benchmarks/flow_kernels.py --tag _s24
-step flow_kernels_gpu_s24_exh 90 env XLA_FLAGS=--xla_gpu_exhaustive_tiling_search=true \
-  python benchmarks/flow_kernels.py --xla-only --tag _s24_exh
-step profile_gpu_s24 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s24
+step flow_kernels_gpu_s24b 150 python benchmarks/flow_kernels.py --tag _s24b
+# step flow_kernels_gpu_s24_exh 90 env XLA_FLAGS=--xla_gpu_exhaustive_tiling_search=true \
+#   python benchmarks/flow_kernels.py --xla-only --tag _s24_exh
+step profile_gpu_s24b 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --jit-dispatch --tag _s24b
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

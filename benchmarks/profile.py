@@ -135,6 +135,21 @@ def dispatch_ms(fn, args, calls: int = 20) -> float:
     return sorted(ts)[len(ts) // 2]
 
 
+def host_events(trace_dir: Path, top: int = 12) -> list[dict]:
+    """The host planes' costliest event names in a trace (XLA's runtime: executable launch, thunks,
+    command-buffer updates), total µs each; on a GPU run the host's share of a call shows here."""
+    files = sorted(trace_dir.rglob("*.xplane.pb"))
+    data = jax.profiler.ProfileData.from_file(str(files[-1]))
+    tot = collections.Counter()
+    for plane in data.planes:
+        if plane.name.startswith("/device:"):
+            continue
+        for line in plane.lines:
+            for ev in line.events:
+                tot[ev.name[:80]] += ev.duration_ns / 1e3
+    return [{"name": n, "us": round(us, 1)} for n, us in tot.most_common(top)]
+
+
 def profile(fn, args, calls: int) -> dict:
     for _ in range(3):
         common.sync(fn(*args))
@@ -148,7 +163,13 @@ def profile(fn, args, calls: int) -> dict:
                 common.sync(fn(*args))
         events, lines = device_events(Path(d))
     r = summarise(events, lines, calls, wall)
-    r["timeline"] = timeline(getattr(device_events, "timed", []), calls)
+    # The timeline from a trace of one call (the device's idle time inside it, and the host's events).
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            common.sync(fn(*args))
+        device_events(Path(d))
+        r["timeline"] = timeline(getattr(device_events, "timed", []), 1)
+        r["host_events_us"] = host_events(Path(d))
     r["dispatch_ms"] = dispatch_ms(fn, args)
     return r
 
@@ -191,6 +212,8 @@ def show(name: str, r: dict) -> None:
         )
         for g in tl["largest_gaps"][:5]:
             print(f"   gap {g['us']:8.1f} us  after {g['after']}  before {g['before']}")
+        for h in r.get("host_events_us", [])[:8]:
+            print(f"   host {h['us']:9.1f} us  {h['name']}")
     print("   by kind: " + ", ".join(f"{k} {v:.2f} ms" for k, v in r["by_kind_ms"].items()))
     copies = r.get("weight_copies") or {}
     print(
@@ -224,6 +247,7 @@ def main():
     p.add_argument("--fns", default="sample_actions,prefill,infer", help="comma list, in this order")
     p.add_argument("--layers", default=None, help="unstacked,stacked (default: unstacked when unrolled)")
     p.add_argument("--budget-s", type=float, default=None, help="skip what starts after this many seconds")
+    p.add_argument("--jit-dispatch", action="store_true", help="also time the call through jax.jit")
     p.add_argument("--tag", default="")
     args = p.parse_args()
     start = time.perf_counter()
@@ -273,6 +297,12 @@ def main():
             print(f"{key}: compiled in {time.perf_counter() - t0:.1f} s", flush=True)
             results[key] = r = profile(compiled, (model, obs, noise), args.calls)
             r["compile_s"] = time.perf_counter() - t0
+            if args.jit_dispatch:  # the same function through jax.jit's C++ dispatch (a second compile)
+                jitted = jax.jit(all_fns[name])
+                common.sync(jitted(model, obs, noise))
+                r["jit_dispatch_ms"] = dispatch_ms(jitted, (model, obs, noise))
+                r["jit_wall_ms"] = common.timeit(jitted, model, obs, noise, iters=10)["median_ms"]
+                print(f"   jax.jit call: dispatch {r['jit_dispatch_ms']:.2f} ms, wall {r['jit_wall_ms']:.2f} ms")
             r["layers"] = layout
             r["weight_copies"] = weight_copies(compiled)
             show(key, r)

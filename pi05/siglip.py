@@ -210,16 +210,19 @@ class Siglip(eqx.Module):
         self.patch_size, self.image_size, self.remat = p, cfg.image_size, remat
 
     def stem(self, images: Float[Array, "b s s 3"]) -> Float[Array, "b g g w"]:
-        """The patch convolution (stride = kernel = patch size, VALID), NHWC."""
+        """The patch embedding: a stride = kernel = patch size VALID convolution (HWIO kernel), computed
+        as one GEMM over the image cut into patches. The values are the convolution's; a GPU runs it
+        as a GEMM in XLA's command buffer, where cuDNN's convolution ran outside it and the launch of
+        the rest of the call waited ~2 ms behind it (session 24's profile, `benchmarks/profile.py`)."""
         dt = images.dtype
-        x = jax.lax.conv_general_dilated(
-            images,
-            self.patch_kernel.astype(dt),
-            window_strides=(self.patch_size, self.patch_size),
-            padding="VALID",
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        )
-        return x + expand_to(self.patch_bias.astype(dt), 4)
+        b, s, s2, c = images.shape
+        p = self.patch_size
+        if s != s2 or s % p:
+            raise ValueError(f"images: expected square sides divisible by patch_size={p}, got {images.shape}")
+        g = s // p
+        x = images.reshape(b, g, p, g, p, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, g, g, p * p * c)
+        k = self.patch_kernel.astype(dt).reshape(p * p * c, -1)
+        return jnp.einsum("bijf,fw->bijw", x, k) + expand_to(self.patch_bias.astype(dt), 4)
 
     def encode(self, images: Float[Array, "b s s 3"]) -> Float[Array, "b p w"]:
         """Patches → position embedding → encoder blocks → final norm (before the head)."""

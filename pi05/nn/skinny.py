@@ -18,6 +18,7 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
 from jaxtyping import Array, Float
 
 
@@ -74,7 +75,7 @@ def skinny_partials(
         out_specs=pl.BlockSpec((1, mp, block_n), lambda j, s: (s, 0, j)),
         out_shape=jax.ShapeDtypeStruct((split, mp, n), jnp.float32),
         interpret=interpret,
-        compiler_params=None if interpret else pl.triton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+        compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
     )(xp, w.astype(x.dtype))
     return out[:, :m]
 
