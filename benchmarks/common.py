@@ -78,3 +78,22 @@ def save(name: str, payload: dict) -> Path:
 def table(rows: list[tuple[str, str]]) -> str:
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def use_conv_stem() -> None:
+    """The patch embedding as `lax.conv_general_dilated` (the layout before session 24), for an A/B."""
+    from pi05 import siglip
+    from pi05.nn.layers import expand_to
+
+    def stem(self, images):
+        dt = images.dtype
+        x = jax.lax.conv_general_dilated(
+            images,
+            self.patch_kernel.astype(dt),
+            window_strides=(self.patch_size, self.patch_size),
+            padding="VALID",
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        return x + expand_to(self.patch_bias.astype(dt), 4)
+
+    siglip.Siglip.stem = stem

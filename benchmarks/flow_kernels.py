@@ -8,7 +8,8 @@ Each of π0.5's expert GEMMs at batch 1 multiplies 50 rows by one layer's weight
 one shape run in one jitted call (distinct weights, as the layers are), timed synchronised, and the
 time per GEMM is set against the weight read at the copy bandwidth measured in the same call. Then a
 whole flow step (18 expert layers: adaRMS norms, fused QKV, attention over a 1 018-key cache, O, the
-GeGLU MLP) with XLA's GEMMs and with the kernel's. Writes benchmarks/results/flow_kernels_<platform><tag>.json.
+GeGLU MLP) with XLA's GEMMs and with the kernel's.
+Writes benchmarks/results/flow_kernels_<platform><tag>.json.
 """
 
 from __future__ import annotations
@@ -31,8 +32,9 @@ try:
     from benchmarks import common
     from benchmarks import profile as bprofile
 except ImportError:  # run as a script
-    import common  # type: ignore[no-redef]
     import profile as bprofile  # type: ignore[no-redef]  # benchmarks/profile.py (first on sys.path)
+
+    import common  # type: ignore[no-redef]
 
 ROWS, LAYERS, WIDTH, MLP, HEADS, HEAD_DIM, PREFIX = 50, 18, 1024, 4096, 8, 256, 968
 SHAPES = {  # the expert's GEMMs per layer: (K, N)
@@ -101,7 +103,7 @@ def layer_params(layers: int, seed: int = 0) -> list[dict]:
         out.append(
             {
                 name: jr.normal(kk, SHAPES[name], jnp.bfloat16) * SHAPES[name][0] ** -0.5
-                for kk, name in zip(ks, SHAPES)
+                for kk, name in zip(ks, SHAPES, strict=True)
             }
         )
     return out
@@ -117,7 +119,7 @@ def ada(x, mod):
 def flow_step(mm, x, params, mods, caches, cos, sin):
     """One Euler step's 18 expert layers (batch 1, `ROWS` tokens) over per-layer prefix caches."""
     mask = jnp.ones((1, ROWS, PREFIX + ROWS), bool)
-    for p, (ma, mf), (ck, cv) in zip(params, mods, caches):
+    for p, (ma, mf), (ck, cv) in zip(params, mods, caches, strict=True):
         h, g1 = ada(x, ma)
         y = mm(h, p["qkv"])
         q = y[:, : HEADS * HEAD_DIM].reshape(ROWS, HEADS, HEAD_DIM)
@@ -128,11 +130,11 @@ def flow_step(mm, x, params, mods, caches, cos, sin):
         kk = jax.lax.dynamic_update_slice(ck, k, (PREFIX, 0, 0))
         vv = jax.lax.dynamic_update_slice(cv, v, (PREFIX, 0, 0))
         a = attend(q[None], kk[None], vv[None], mask)[0].reshape(ROWS, HEADS * HEAD_DIM)
-        x = (x + mm(a, p["o"]) * g1).astype(jnp.bfloat16)
+        x = (x.astype(jnp.float32) + mm(a, p["o"]) * g1).astype(jnp.bfloat16)
         h, g2 = ada(x, mf)
         gu = mm(h, p["gate_up"])
         act = (jax.nn.gelu(gu[:, :MLP], approximate=True) * gu[:, MLP:]).astype(jnp.bfloat16)
-        x = (x + mm(act, p["down"]) * g2).astype(jnp.bfloat16)
+        x = (x.astype(jnp.float32) + mm(act, p["down"]) * g2).astype(jnp.bfloat16)
     return x
 
 
@@ -148,13 +150,17 @@ def main():
     layers = 2 if args.quick else LAYERS
     ceil = common.ceilings() if on_gpu else common.ceilings(n=512, copy_gb=0.05)
     bw = ceil["copy_tb_s"]
-    print(f"device {common.device_name()}  ceilings {ceil['matmul_bf16_tflops']:.0f} TFLOP/s, {bw:.2f} TB/s", flush=True)
+    print(
+        f"device {common.device_name()}  ceilings {ceil['matmul_bf16_tflops']:.0f} TFLOP/s, {bw:.2f} TB/s",
+        flush=True,
+    )
     x = jr.normal(jr.key(9), (ROWS, 4096), jnp.bfloat16)
     res = {"ceilings": ceil, "rows": ROWS, "layers": layers, "gemm": {}, "step": {}}
     timeit = functools.partial(common.timeit, iters=args.iters)
 
     def measure(fn, *a) -> float:  # µs per call: device time on a GPU, else wall (min)
         return device_us(fn, a) if on_gpu else timeit(fn, *a)["min_ms"] * 1e3
+
     best = {}
     for name, (k, n) in SHAPES.items():
         ws, xk = weights(k, n, layers), x[:, :k]
@@ -179,7 +185,10 @@ def main():
         common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res)
     # One flow step: 18 layers, XLA's GEMMs and (per shape) the best kernel config.
     params = layer_params(layers)
-    mods = [(jr.normal(jr.key(200 + i), (1, 3 * WIDTH)) * 0.1, jr.normal(jr.key(300 + i), (1, 3 * WIDTH)) * 0.1) for i in range(layers)]
+    mods = [
+        (jr.normal(jr.key(200 + i), (1, 3 * WIDTH)) * 0.1, jr.normal(jr.key(300 + i), (1, 3 * WIDTH)) * 0.1)
+        for i in range(layers)
+    ]
     caches = [
         (jr.normal(jr.key(400 + i), (PREFIX + ROWS, 1, HEAD_DIM), jnp.bfloat16),) * 2 for i in range(layers)
     ]
@@ -204,17 +213,25 @@ def main():
         t = timeit(f, xs, params, mods, caches, cos, sin)
         dev = measure(f, xs, params, mods, caches, cos, sin) / 1e3
         outs[vname] = f(xs, params, mods, caches, cos, sin)
-        res["step"][vname] = {"median_ms": t["median_ms"], "min_ms": t["min_ms"], "device_ms": dev, "compile_s": c_s}
+        res["step"][vname] = {
+            "median_ms": t["median_ms"],
+            "min_ms": t["min_ms"],
+            "device_ms": dev,
+            "compile_s": c_s,
+        }
         print(
-            f"flow step ({layers} layers), {vname}: device {dev:.3f} ms, wall median {t['median_ms']:.3f} ms, "
-            f"min {t['min_ms']:.3f} ms",
+            f"flow step ({layers} layers), {vname}: device {dev:.3f} ms, "
+            f"wall median {t['median_ms']:.3f} ms, min {t['min_ms']:.3f} ms",
             flush=True,
         )
     if "kernel" in outs:
         d = jnp.abs(outs["kernel"].astype(jnp.float32) - outs["xla"].astype(jnp.float32))
         res["step"]["max_abs_diff"] = float(d.max())
         res["step"]["ref_max_abs"] = float(jnp.abs(outs["xla"].astype(jnp.float32)).max())
-        print(f"kernel vs XLA: max |diff| {res['step']['max_abs_diff']:.4f} of max {res['step']['ref_max_abs']:.2f}")
+        print(
+            f"kernel vs XLA: max |diff| {res['step']['max_abs_diff']:.4f} "
+            f"of max {res['step']['ref_max_abs']:.2f}"
+        )
     w_bytes = sum(k * n * 2 for k, n in SHAPES.values()) * layers
     res["step"]["weight_read_floor_ms"] = w_bytes / (bw * 1e12) * 1e3
     print("saved", common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res))

@@ -91,6 +91,11 @@ def main():
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--subtask-tokens", type=int, default=12)
     p.add_argument("--tag", default="")
+    p.add_argument(
+        "--conv-stem",
+        action="store_true",
+        help="SigLIP's patch embedding as the convolution (before session 24)",
+    )
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
     p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
     p.add_argument(
@@ -102,6 +107,8 @@ def main():
     p.add_argument("--skip-infer", action="store_true", help="no hierarchical `infer` (saves its compile)")
     args = p.parse_args()
 
+    if args.conv_stem:
+        common.use_conv_stem()
     cfg = zoo.config(args.config)
     cfg = dataclasses.replace(cfg, dtype=args.dtype, attn_impl=args.attn, unroll=args.unroll)
     if args.image_size:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import itertools
 import re
 import tempfile
 import time
@@ -107,7 +108,7 @@ def timeline(timed: list[tuple[float, float, str]], calls: int, top: int = 8) ->
         run = ev[c * k : (c + 1) * k]
         end = run[0][0] + run[0][1]
         spans.append((max(s + d for s, d, _ in run) - run[0][0]) / 1e6)
-        for (s0, d0, n0), (s1, d1, n1) in zip(run, run[1:]):
+        for (s0, d0, n0), (s1, d1, n1) in itertools.pairwise(run):
             g = (s1 - max(end, s0 + d0)) / 1e3  # µs with no kernel running
             end = max(end, s1 + d1)
             if g <= 0:
@@ -207,7 +208,8 @@ def show(name: str, r: dict) -> None:
     tl = r.get("timeline") or {}
     if tl:
         print(
-            f"   device span {tl['span_ms']:.2f} ms/call, host dispatch {r.get('dispatch_ms', float('nan')):.2f} ms; "
+            f"   device span {tl['span_ms']:.2f} ms/call, "
+            f"host dispatch {r.get('dispatch_ms', float('nan')):.2f} ms; "
             "idle between kernels: " + ", ".join(f"{k} {v:.2f} ms" for k, v in tl["idle_ms_by_gap"].items())
         )
         for g in tl["largest_gaps"][:5]:
@@ -248,9 +250,16 @@ def main():
     p.add_argument("--layers", default=None, help="unstacked,stacked (default: unstacked when unrolled)")
     p.add_argument("--budget-s", type=float, default=None, help="skip what starts after this many seconds")
     p.add_argument("--jit-dispatch", action="store_true", help="also time the call through jax.jit")
+    p.add_argument(
+        "--conv-stem",
+        action="store_true",
+        help="SigLIP's patch embedding as the convolution (before session 24)",
+    )
     p.add_argument("--tag", default="")
     args = p.parse_args()
     start = time.perf_counter()
+    if args.conv_stem:
+        common.use_conv_stem()
     layouts = (args.layers or ("stacked" if args.no_unroll else "unstacked")).split(",")
     if set(layouts) - {"stacked", "unstacked"}:
         raise ValueError(f"--layers: expected a comma list of stacked / unstacked, got {args.layers!r}")
@@ -302,7 +311,9 @@ def main():
                 common.sync(jitted(model, obs, noise))
                 r["jit_dispatch_ms"] = dispatch_ms(jitted, (model, obs, noise))
                 r["jit_wall_ms"] = common.timeit(jitted, model, obs, noise, iters=10)["median_ms"]
-                print(f"   jax.jit call: dispatch {r['jit_dispatch_ms']:.2f} ms, wall {r['jit_wall_ms']:.2f} ms")
+                print(
+                    f"   jax.jit call: dispatch {r['jit_dispatch_ms']:.2f} ms, wall {r['jit_wall_ms']:.2f} ms"
+                )
             r["layers"] = layout
             r["weight_copies"] = weight_copies(compiled)
             show(key, r)

@@ -22,3 +22,41 @@ def test_inference_benchmark_runs_on_the_dummy(tmp_path, monkeypatch):
     assert out["layers"] == "unstacked"
     assert b1["sample_actions"]["median_ms"] > 0 and b1["infer"]["median_ms"] > 0
     assert b1["kv_gb"] > 0 and b1["floor_ms"] > 0
+
+
+def test_timeline_finds_the_gaps_inside_each_call():
+    from benchmarks import profile
+
+    # Two calls of three kernels (start ns, duration ns): 1 µs then 42 µs of idle device in each.
+    ev = [(0, 5000, "a"), (6000, 2000, "b"), (50000, 1000, "c")]
+    ev += [(s + 10**6, d, n) for s, d, n in ev]
+    tl = profile.timeline(ev, calls=2)
+    assert tl["span_ms"] == pytest.approx(0.051)
+    assert tl["idle_ms_by_gap"] == {"<2us": pytest.approx(0.001), "10-100us": pytest.approx(0.042)}
+    assert tl["largest_gaps"][0] == {"us": 42.0, "after": "b", "before": "c"}
+    # Overlapping kernels (two streams) leave no idle time between them.
+    assert profile.timeline([(0, 5000, "a"), (1000, 2000, "b"), (5000, 100, "c")], 1)["idle_ms_by_gap"] == {}
+    assert profile.timeline([], 1) == {}
+
+
+@pytest.mark.slow
+def test_flow_kernels_benchmark_runs_interpreted(tmp_path, monkeypatch):
+    from benchmarks import common, flow_kernels
+
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    monkeypatch.setattr(flow_kernels, "ROWS", 16)
+    monkeypatch.setattr(flow_kernels, "PREFIX", 16)
+    monkeypatch.setattr(
+        flow_kernels,
+        "SHAPES",
+        # Shapes the quick config fits (n % 64, (k / 2) % 128), so the kernel's flow step runs too.
+        {"qkv": (256, 10 * 64), "o": (8 * 64, 256), "gate_up": (256, 512), "down": (256, 256)},
+    )
+    monkeypatch.setattr(flow_kernels, "WIDTH", 256)
+    monkeypatch.setattr(flow_kernels, "MLP", 256)
+    monkeypatch.setattr(flow_kernels, "HEAD_DIM", 64)
+    monkeypatch.setattr(sys, "argv", ["flow_kernels.py", "--quick", "--iters", "1", "--tag", "_test"])
+    flow_kernels.main()
+    out = json.loads((tmp_path / "flow_kernels_cpu_test.json").read_text())
+    assert set(out["gemm"]) == {"qkv", "o", "gate_up", "down"}
+    assert out["step"]["max_abs_diff"] < 0.05 * out["step"]["ref_max_abs"]

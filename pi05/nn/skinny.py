@@ -35,7 +35,7 @@ def _kernel(x_ref, w_ref, o_ref, *, block_k: int):
 
 
 def _check(x, w, block_n, block_k, split):
-    m, k = x.shape
+    k = x.shape[1]
     if w.ndim != 2 or w.shape[0] != k:
         raise ValueError(f"skinny_matmul: w expected shape ({k}, n), got {w.shape}")
     n = w.shape[1]
@@ -46,10 +46,12 @@ def _check(x, w, block_n, block_k, split):
         )
 
 
-@functools.partial(jax.jit, static_argnames=("block_n", "block_k", "split", "num_warps", "num_stages", "interpret"))
+@functools.partial(
+    jax.jit, static_argnames=("block_n", "block_k", "split", "num_warps", "num_stages", "interpret")
+)
 def skinny_partials(
     x: Float[Array, "m k"],
-    w: Float[Array, "k n"],
+    w: Float[Array, "kw n"],
     *,
     block_n: int = 64,
     block_k: int = 128,
@@ -75,12 +77,14 @@ def skinny_partials(
         out_specs=pl.BlockSpec((1, mp, block_n), lambda j, s: (s, 0, j)),
         out_shape=jax.ShapeDtypeStruct((split, mp, n), jnp.float32),
         interpret=interpret,
-        compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+        compiler_params=None
+        if interpret
+        else pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
     )(xp, w.astype(x.dtype))
     return out[:, :m]
 
 
-def skinny_matmul(x: Float[Array, "m k"], w: Float[Array, "k n"], *, interpret: bool = False, **kw) -> Array:
+def skinny_matmul(x: Float[Array, "m k"], w: Float[Array, "kw n"], *, interpret: bool = False, **kw) -> Array:
     """`x @ w` in float32 through `skinny_partials` on a GPU (or `interpret`), `jnp.dot` elsewhere."""
     if interpret or jax.devices()[0].platform == "gpu":
         return skinny_partials(x, w, interpret=interpret, **kw).sum(0)

@@ -365,3 +365,24 @@ def test_cross_entropy_without_targets_is_zero():
     for (_, per), g in _ce_both_ways(m, obs, prefix_out):
         np.testing.assert_array_equal(per, 0.0)
         np.testing.assert_array_equal(g, 0.0)
+
+
+@pytest.mark.parametrize("patch,size", [(4, 32), (14, 56)])
+def test_patch_stem_is_the_convolution(patch, size):
+    """SigLIP's patch embedding as one GEMM over the cut image equals the stride-p VALID convolution."""
+
+    from pi05.nn.layers import expand_to
+    from pi05.siglip import Siglip, siglip_preset
+
+    cfg = siglip_preset("mu/14", image_size=size, patch_size=patch)
+    m = Siglip(cfg, 16, key=jax.random.key(0))
+    m = eqx.tree_at(lambda t: t.patch_bias, m, jax.random.normal(jax.random.key(1), m.patch_bias.shape))
+    img = jax.random.uniform(jax.random.key(2), (2, size, size, 3), minval=-1, maxval=1)
+    conv = jax.lax.conv_general_dilated(
+        img, m.patch_kernel, (patch, patch), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    ) + expand_to(m.patch_bias, 4)
+    got = m.stem(img)
+    assert got.shape == conv.shape == (2, size // patch, size // patch, cfg.width)
+    assert jnp.allclose(got, conv, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="images: expected square sides divisible by patch_size"):
+        m.stem(img[:, : size - 2, : size - 2])
