@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import jax.random as jr
 
 from pi05.nn.attention import attend
+from pi05.nn.pallas_attention import flow_attention
 from pi05.nn.skinny import skinny_partials
 
 try:
@@ -116,8 +117,9 @@ def ada(x, mod):
     return (y * (1 + scale) + shift).astype(x.dtype), gate
 
 
-def flow_step(mm, x, params, mods, caches, cos, sin):
-    """One Euler step's 18 expert layers (batch 1, `ROWS` tokens) over per-layer prefix caches."""
+def flow_step(mm, x, params, mods, caches, cos, sin, att=attend):
+    """One Euler step's 18 expert layers (batch 1, `ROWS` tokens) over per-layer prefix caches;
+    `mm` the GEMM, `att` the attention (`attend`'s signature)."""
     mask = jnp.ones((1, ROWS, PREFIX + ROWS), bool)
     for p, (ma, mf), (ck, cv) in zip(params, mods, caches, strict=True):
         h, g1 = ada(x, ma)
@@ -129,7 +131,7 @@ def flow_step(mm, x, params, mods, caches, cos, sin):
         k = (k * cos[:, None] + jnp.roll(k, 1, -1) * sin[:, None]).astype(jnp.bfloat16)
         kk = jax.lax.dynamic_update_slice(ck, k, (PREFIX, 0, 0))
         vv = jax.lax.dynamic_update_slice(cv, v, (PREFIX, 0, 0))
-        a = attend(q[None], kk[None], vv[None], mask)[0].reshape(ROWS, HEADS * HEAD_DIM)
+        a = att(q[None], kk[None], vv[None], mask)[0].reshape(ROWS, HEADS * HEAD_DIM)
         x = (x.astype(jnp.float32) + mm(a, p["o"]) * g1).astype(jnp.bfloat16)
         h, g2 = ada(x, mf)
         gu = mm(h, p["gate_up"])
@@ -204,9 +206,12 @@ def main():
             return xla_mm(h, w) if cfg is None else kernel_mm(cfg, interpret)(h, w)
 
         variants["kernel"] = mixed
+    variants = {k: (mm, attend) for k, mm in variants.items()}
+    if not args.xla_only:  # XLA's GEMMs with the one-kernel attention (`pi05.nn.pallas_attention`)
+        variants["pallas_attention"] = (xla_mm, functools.partial(flow_attention, interpret=interpret))
     outs = {}
-    for vname, mm in variants.items():
-        f = jax.jit(functools.partial(flow_step, mm))
+    for vname, (mm, att) in variants.items():
+        f = jax.jit(functools.partial(flow_step, mm, att=att))
         t0 = time.perf_counter()
         f = f.lower(xs, params, mods, caches, cos, sin).compile()
         c_s = time.perf_counter() - t0
@@ -224,10 +229,13 @@ def main():
             f"wall median {t['median_ms']:.3f} ms, min {t['min_ms']:.3f} ms",
             flush=True,
         )
+    res["step"]["ref_max_abs"] = float(jnp.abs(outs["xla"].astype(jnp.float32)).max())
+    for vname in outs:
+        if vname == "xla":
+            continue
+        d = jnp.abs(outs[vname].astype(jnp.float32) - outs["xla"].astype(jnp.float32))
+        res["step"]["max_abs_diff" if vname == "kernel" else f"max_abs_diff_{vname}"] = float(d.max())
     if "kernel" in outs:
-        d = jnp.abs(outs["kernel"].astype(jnp.float32) - outs["xla"].astype(jnp.float32))
-        res["step"]["max_abs_diff"] = float(d.max())
-        res["step"]["ref_max_abs"] = float(jnp.abs(outs["xla"].astype(jnp.float32)).max())
         print(
             f"kernel vs XLA: max |diff| {res['step']['max_abs_diff']:.4f} "
             f"of max {res['step']['ref_max_abs']:.2f}"

@@ -9,15 +9,14 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Session 24: where the batch-1 call idles, and the
-# flow step's GEMMs against a split-K Pallas kernel (pi05.nn.skinny):
-#   (session 21: inference_gpu_s21, profile_gpu_s21; session 19: compiler settings, none faster; sessions
-#   17-18: train_step_full_gpu_s17_*, _s18_*. Retag the steps below before the next call.)
-#   1. flow_kernels_gpu_s24: the four expert GEMM shapes x 18 layers, XLA vs the kernel's config sweep,
-#      and one 18-layer flow step with each                                                      (~150 s)
-#   2. flow_kernels_gpu_s24_exh: XLA's GEMMs under --xla_gpu_exhaustive_tiling_search (split-K tilings
-#      included in the autotuner's search)                                                       (~90 s)
-#   3. profile_gpu_s24: sample_actions and prefill, kernels by kind and the device timeline's gaps  (~200 s)
+# Steps (results in benchmarks/results/<name>.json). Next call (session 25): the flow step with the
+# one-kernel attention (pi05.nn.pallas_attention, not yet run on a GPU) and the split-K GEMMs:
+#   (session 24: flow_kernels_gpu_s24b, profile_gpu_s24{,b,c_*,d_*}, inference_gpu_s24{d,e}_*, H200: the
+#   host's dispatch, the patch convolution's gap, command-buffer flags, split-K GEMMs; session 21:
+#   inference_gpu_s21, profile_gpu_s21. Retag the steps below before the next call.)
+#   1. flow_kernels_gpu_s25: the four expert GEMM shapes x 18 layers, XLA vs the kernel's config sweep,
+#      and one 18-layer flow step with XLA, the kernel's GEMMs and the one-kernel attention     (~150 s)
+#   2. profile_gpu_s25: sample_actions and prefill, kernels by kind, the device timeline's gaps  (~200 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -41,8 +40,6 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step flow_kernels_gpu_s24b 150 python benchmarks/flow_kernels.py --tag _s24b
-# step flow_kernels_gpu_s24_exh 90 env XLA_FLAGS=--xla_gpu_exhaustive_tiling_search=true \
-#   python benchmarks/flow_kernels.py --xla-only --tag _s24_exh
-step profile_gpu_s24b 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --jit-dispatch --tag _s24b
+step flow_kernels_gpu_s25 150 python benchmarks/flow_kernels.py --tag _s25
+step profile_gpu_s25 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s25
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

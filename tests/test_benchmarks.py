@@ -60,3 +60,4 @@ def test_flow_kernels_benchmark_runs_interpreted(tmp_path, monkeypatch):
     out = json.loads((tmp_path / "flow_kernels_cpu_test.json").read_text())
     assert set(out["gemm"]) == {"qkv", "o", "gate_up", "down"}
     assert out["step"]["max_abs_diff"] < 0.05 * out["step"]["ref_max_abs"]
+    assert out["step"]["max_abs_diff_pallas_attention"] < 0.05 * out["step"]["ref_max_abs"]

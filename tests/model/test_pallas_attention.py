@@ -1,0 +1,59 @@
+"""The one-kernel flow-step attention (`pi05.nn.pallas_attention`) against `attend`, interpreted on a CPU."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import jax.random as jr
+import pytest
+
+from pi05.nn.attention import attend
+from pi05.nn.pallas_attention import flow_attention
+
+
+@pytest.mark.parametrize(
+    "b,t,n,kh,s,bq,bk",
+    [
+        (1, 50, 8, 1, 90, 32, 32),  # the flow step's shape, scaled down: 8 heads on one key head
+        (2, 7, 4, 2, 33, 16, 16),  # two key heads, keys and rows not multiples of the blocks
+        (1, 3, 2, 2, 16, 16, 16),  # one query head per key head
+    ],
+)
+def test_equals_attend_under_a_mask(b, t, n, kh, s, bq, bk):
+    h = 32
+    k0, k1, k2, k3 = jr.split(jr.key(0), 4)
+    q = jr.normal(k0, (b, t, n, h)) * h**-0.5
+    k = jr.normal(k1, (b, s, kh, h))
+    v = jr.normal(k2, (b, s, kh, h))
+    # A padded prefix (the last keys invisible to all) and a random mask elsewhere; every row sees key 0.
+    mask = (jr.uniform(k3, (b, t, s)) > 0.4).at[:, :, 0].set(True).at[:, :, s - 3 :].set(False)
+    got = flow_attention(q, k, v, mask, block_q=bq, block_k=bk, interpret=True)
+    ref = attend(q, k, v, mask)
+    assert got.shape == ref.shape
+    assert jnp.allclose(got, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_masked_keys_do_not_matter():
+    b, t, n, kh, s, h = 1, 5, 2, 1, 40, 16
+    q = jr.normal(jr.key(1), (b, t, n, h))
+    k = jr.normal(jr.key(2), (b, s, kh, h))
+    v = jr.normal(jr.key(3), (b, s, kh, h))
+    mask = jnp.broadcast_to(jnp.arange(s) < 20, (b, t, s))
+    a = flow_attention(q, k, v, mask, block_q=16, block_k=16, interpret=True)
+    noisy = k.at[:, 20:].set(1e3), v.at[:, 20:].set(-1e3)
+    b_ = flow_attention(q, *noisy, mask, block_q=16, block_k=16, interpret=True)
+    assert jnp.allclose(a, b_, atol=1e-6)
+
+
+def test_bad_shapes_name_what_was_expected():
+    q = jnp.ones((1, 4, 4, 16))
+    k = jnp.ones((1, 8, 1, 16))
+    with pytest.raises(ValueError, match="mask expected shape"):
+        flow_attention(q, k, k, jnp.ones((1, 4, 7), bool), interpret=True)
+    with pytest.raises(ValueError, match="multiple of key heads"):
+        flow_attention(
+            jnp.ones((1, 4, 3, 16)),
+            jnp.ones((1, 8, 2, 16)),
+            jnp.ones((1, 8, 2, 16)),
+            jnp.ones((1, 4, 8), bool),
+            interpret=True,
+        )
