@@ -16,7 +16,9 @@
 #   inference_gpu_s21, profile_gpu_s21. Retag the steps below before the next call.)
 #   1. flow_kernels_gpu_s25: the four expert GEMM shapes x 18 layers, XLA vs the kernel's config sweep,
 #      and one 18-layer flow step with XLA, the kernel's GEMMs and the one-kernel attention     (~150 s)
-#   2. profile_gpu_s25: sample_actions and prefill, kernels by kind, the device timeline's gaps  (~200 s)
+#   2. inference_gpu_s25{,_pallas}: sample_actions b1 with XLA's attention and with attn_impl="pallas",
+#      one after the other on the same card                                                      (~2 x 200 s)
+#   3. profile_gpu_s25: sample_actions and prefill, kernels by kind, the device timeline's gaps  (~200 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -41,5 +43,8 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 step flow_kernels_gpu_s25 150 python benchmarks/flow_kernels.py --tag _s25
+step inference_gpu_s25 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25
+step inference_gpu_s25_pallas 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer \
+  --attn pallas --tag _s25_pallas
 step profile_gpu_s25 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s25
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

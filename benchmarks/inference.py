@@ -85,7 +85,7 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--config", default="pi05")
     p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
-    p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
+    p.add_argument("--attn", default="xla", choices=["xla", "cudnn", "pallas"])
     p.add_argument("--batches", default="1,8")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--image-size", type=int, default=None)

@@ -240,7 +240,7 @@ def weight_copies(compiled) -> dict:
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--config", default="pi05")
-    p.add_argument("--attn", default="xla", choices=["xla", "cudnn"])
+    p.add_argument("--attn", default="xla", choices=["xla", "cudnn", "pallas"])
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--calls", type=int, default=5)
     p.add_argument("--subtask-tokens", type=int, default=12)

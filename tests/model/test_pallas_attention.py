@@ -57,3 +57,18 @@ def test_bad_shapes_name_what_was_expected():
             jnp.ones((1, 4, 8), bool),
             interpret=True,
         )
+
+
+@pytest.mark.slow
+def test_sample_actions_with_the_pallas_attention_equal_xla():
+    """`attn_impl="pallas"` through the whole model (prefix, cache, flow steps), interpreted here."""
+    import pi05
+
+    from .helpers import observation, small
+
+    m = small()
+    obs = observation(m, batch=2, key=5)
+    noise = jr.normal(jr.key(6), (2, m.config.action_horizon, m.config.action_dim))
+    ref = pi05.sample_actions(m, obs, noise=noise, num_steps=2)
+    got = pi05.sample_actions(pi05.with_config(m, attn_impl="pallas"), obs, noise=noise, num_steps=2)
+    assert jnp.allclose(got, ref, atol=1e-4, rtol=1e-4)
