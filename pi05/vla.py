@@ -374,6 +374,8 @@ def _expert_step(model, obs, cache, visible, start, x_t, time, modulation):
     head = _require_expert(model)
     suffix = embed_suffix(model, obs, x_t, time)
     mask, _ = _suffix_attention(visible, suffix)
+    if cache.end is not None and cache.capacity > mask.shape[-1]:  # a buffer with unused slots: masked
+        mask = jnp.pad(mask, ((0, 0), (0, 0), (0, cache.capacity - mask.shape[-1])))
     positions = start[:, None] + jnp.arange(suffix.tokens.shape[1], dtype=jnp.int32)[None, :]
     cond = suffix.cond if modulation is None else modulation
     outs, new = model.llm(_streams(model, None, suffix.tokens), positions, mask, [None, cond], cache=cache)
@@ -491,7 +493,10 @@ def flow_field(
     cfg = model.config
     t = cfg.head.suffix_len(cfg.action_horizon)  # type: ignore[union-attr]
     p = cache.capacity
-    buffer = cache.with_capacity(p + t)
+    # The Pallas attention reads keys in blocks of 64: a buffer rounded up to them (the extra slots masked)
+    # spares it a padded copy of every layer's keys and values per step.
+    cap = p + t if cfg.attn_impl != "pallas" else -(-(p + t) // 64) * 64
+    buffer = cache.with_capacity(cap)
     b = obs.batch_size
 
     def velocity(x, time, modulation, buf: KVCache):

@@ -82,16 +82,27 @@ def flow_attention(
         raise ValueError(f"flow_attention: mask expected shape {(b, t, s)}, got {mask.shape}")
     g = n // kh
     rows = t * g
+    # A query block that divides the rows where one does (no padded copy of the queries): 400 rows of
+    # the flow step take blocks of 16.
+    while block_q > 16 and rows % block_q:
+        block_q //= 2
     rp = pl.cdiv(rows, block_q) * block_q
     sp = pl.cdiv(s, block_k) * block_k
-    # [b, t, kh, g, h] -> [b·kh, t·g, h]: a key head's query rows together, t-major.
+    # [b, t, kh, g, h] -> [b·kh, t·g, h]: a key head's query rows together, t-major (with one key head,
+    # as π0.5's, these reshapes are free); pads only where the blocks do not divide the lengths.
     qr = q.reshape(b, t, kh, g, h).transpose(0, 2, 1, 3, 4).reshape(b * kh, rows, h)
-    qr = jnp.pad(qr, ((0, 0), (0, rp - rows), (0, 0)))
-    kr = jnp.pad(k.transpose(0, 2, 1, 3).reshape(b * kh, s, h), ((0, 0), (0, sp - s), (0, 0)))
-    vr = jnp.pad(v.transpose(0, 2, 1, 3).reshape(b * kh, s, h), ((0, 0), (0, sp - s), (0, 0)))
-    # The mask per row (each query's g heads share it), int8, padded rows and keys masked out.
+    kr = k.transpose(0, 2, 1, 3).reshape(b * kh, s, h)
+    vr = v.transpose(0, 2, 1, 3).reshape(b * kh, s, h)
+    if rp != rows:
+        qr = jnp.pad(qr, ((0, 0), (0, rp - rows), (0, 0)))
+    if sp != s:
+        kr = jnp.pad(kr, ((0, 0), (0, sp - s), (0, 0)))
+        vr = jnp.pad(vr, ((0, 0), (0, sp - s), (0, 0)))
+    # The mask per row (each query's g heads share it), int8, padded rows and keys masked out. It is the
+    # same for every layer of a call, so XLA computes it once.
     mr = jnp.repeat(mask.astype(jnp.int8), g, axis=1)  # [b, t·g, s]
-    mr = jnp.pad(mr, ((0, 0), (0, rp - rows), (0, sp - s)))
+    if rp != rows or sp != s:
+        mr = jnp.pad(mr, ((0, 0), (0, rp - rows), (0, sp - s)))
     mr = jnp.broadcast_to(mr[:, None], (b, kh, rp, sp)).reshape(b * kh, rp, sp)
     out = pl.pallas_call(
         functools.partial(_kernel, block_k=block_k),
@@ -109,5 +120,5 @@ def flow_attention(
             None if interpret else pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages)
         ),
     )(qr, kr, vr, mr)
-    out = out[:, :rows].reshape(b, kh, t, g, h).transpose(0, 2, 1, 3, 4)
+    out = (out if rp == rows else out[:, :rows]).reshape(b, kh, t, g, h).transpose(0, 2, 1, 3, 4)
     return out.reshape(b, t, n, h)

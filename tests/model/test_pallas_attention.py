@@ -60,13 +60,16 @@ def test_bad_shapes_name_what_was_expected():
 
 
 @pytest.mark.slow
-def test_sample_actions_with_the_pallas_attention_equal_xla():
-    """`attn_impl="pallas"` through the whole model (prefix, cache, flow steps), interpreted here."""
+@pytest.mark.parametrize("unstacked", [False, True])
+def test_sample_actions_with_the_pallas_attention_equal_xla(unstacked):
+    """`attn_impl="pallas"` through the whole model (prefix, cache, flow steps), interpreted here.
+
+    Unstacked, the flow steps write into per-layer buffers, which the Pallas path rounds up to 64 keys."""
     import pi05
 
     from .helpers import observation, small
 
-    m = small()
+    m = pi05.unstack_layers(small()) if unstacked else small()
     obs = observation(m, batch=2, key=5)
     noise = jr.normal(jr.key(6), (2, m.config.action_horizon, m.config.action_dim))
     ref = pi05.sample_actions(m, obs, noise=noise, num_steps=2)
