@@ -6,8 +6,8 @@ layer-steps per `sample_actions`. This Pallas (Triton) kernel does it in one: an
 key blocks (flash attention) with the boolean mask applied in the loop.
 
 Grouped-query attention: the `g = n / k` query heads of one key head share its keys, so their rows are
-stacked, `(t · g)` rows per key head, and each kernel program takes a block of those rows. The keys are
-padded to a multiple of `block_k` and masked there.
+stacked, `(t · g)` rows per key head, and each kernel program takes a block of those rows. Where
+`block_k` does not divide the keys, they are padded to a multiple of it and masked there.
 
 `flow_attention(q, k, v, mask)` takes the layout of `pi05.nn.attention.attend` (pre-scaled queries) and
 returns its values up to float rounding; `interpret=True` runs Pallas's interpreter (the tests, on a CPU).
@@ -70,8 +70,8 @@ def flow_attention(
 ) -> Float[Array, "b t n h"]:
     """Softmax attention of pre-scaled queries over keys under a boolean mask, in one kernel.
 
-    A row whose mask is all false returns zeros (XLA's `attend` returns the mean of the values there;
-    no caller has such a row: every token sees at least itself)."""
+    A row whose mask is all false returns zeros (XLA's `attend` returns the mean of the values there).
+    Only padding queries have such rows, and no valid token reads their outputs."""
     b, t, n, h = q.shape
     s, kh = k.shape[1], k.shape[2]
     if k.shape != (b, s, kh, h) or v.shape != k.shape:
