@@ -147,7 +147,8 @@ def host_events(trace_dir: Path, top: int = 12) -> list[dict]:
             continue
         for line in plane.lines:
             for ev in line.events:
-                tot[ev.name[:80]] += ev.duration_ns / 1e3
+                if not ev.name.startswith("$"):  # Python frames (the profiler's own calls lead them)
+                    tot[ev.name[:80]] += ev.duration_ns / 1e3
     return [{"name": n, "us": round(us, 1)} for n, us in tot.most_common(top)]
 
 
