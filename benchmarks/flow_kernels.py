@@ -6,9 +6,11 @@
 
 Each of π0.5's expert GEMMs at batch 1 multiplies 50 rows by one layer's weight; 18 layers' worth of
 one shape run in one jitted call (distinct weights, as the layers are), timed synchronised, and the
-time per GEMM is set against the weight read at the copy bandwidth measured in the same call. Then a
-whole flow step (18 expert layers: adaRMS norms, fused QKV, attention over a 1 018-key cache, O, the
-GeGLU MLP) with XLA's GEMMs and with the kernel's.
+time per GEMM is set against the weight read at the copy bandwidth measured in the same call. Then each
+layer's attention (50 queries x 8 heads over a 1 024-key cache), XLA's `attend` against the one-kernel
+`pi05.nn.pallas_attention` in a few tilings. Then a whole flow step (18 expert layers: adaRMS norms,
+fused QKV, attention over a 1 018-key cache, O, the GeGLU MLP) with XLA's GEMMs, with the kernel's, and
+with XLA's GEMMs and the Pallas attention.
 Writes benchmarks/results/flow_kernels_<platform><tag>.json.
 """
 
@@ -91,6 +93,37 @@ def configs(quick: bool):
     for bn, split, bk, warps, stages in itertools.product((32, 64, 128), (1, 2, 4, 8), (64, 128), (4,), (3,)):
         out.append(dict(block_n=bn, block_k=bk, split=split, num_warps=warps, num_stages=stages))
     return out
+
+
+def attention_configs(quick: bool) -> list[dict]:
+    """(block_q, block_k, warps, stages) of `flow_attention` to time; 400 query rows take blocks of 16."""
+    grid = [(16, 64, 4, 2)] if quick else [(16, 32, 4, 2), (16, 64, 4, 2), (16, 128, 4, 2), (16, 64, 8, 2)]
+    grid += [] if quick else [(16, 64, 4, 3), (32, 64, 8, 2)]
+    return [dict(block_q=a, block_k=b, num_warps=w, num_stages=st) for a, b, w, st in grid]
+
+
+def attention_table(layers: int, interpret: bool, measure, quick: bool) -> dict:
+    """µs per layer's attention of the flow step (50 queries x 8 heads over one key head's cache,
+    rounded up to 64 keys as the model's Pallas path does), XLA's `attend` against `flow_attention`."""
+    s = -(-(PREFIX + ROWS) // 64) * 64
+    q = jr.normal(jr.key(11), (1, ROWS, HEADS, HEAD_DIM), jnp.bfloat16) * HEAD_DIM**-0.5
+    kv = [(jr.normal(jr.key(500 + i), (1, s, 1, HEAD_DIM), jnp.bfloat16),) * 2 for i in range(layers)]
+    mask = jnp.broadcast_to(jnp.arange(s) < PREFIX + ROWS, (1, ROWS, s))
+    ref = jax.jit(lambda q, kv: [attend(q, k, v, mask) for k, v in kv])
+    row = {"keys": s, "xla_us": measure(ref, q, kv) / layers, "kernel": []}
+    want = ref(q, kv)[0].astype(jnp.float32)
+    for cfg in attention_configs(quick):
+        f = jax.jit(
+            lambda q, kv, cfg=cfg: [flow_attention(q, k, v, mask, interpret=interpret, **cfg) for k, v in kv]
+        )
+        try:
+            us = measure(f, q, kv) / layers
+            err = float(jnp.abs(f(q, kv)[0].astype(jnp.float32) - want).max())
+        except Exception as e:  # a tiling Triton cannot compile: record it, go on
+            row["kernel"].append({**cfg, "error": str(e).splitlines()[0][:200]})
+            continue
+        row["kernel"].append({**cfg, "us": us, "max_abs_diff": err})
+    return row
 
 
 def fits(cfg, k, n):
@@ -184,6 +217,18 @@ def main():
                 best[name] = {kk: v for kk, v in b.items() if kk != "us"}
                 print(f"         best kernel {b['us']:.2f} us/GEMM: {best[name]}", flush=True)
         res["gemm"][name] = row
+        common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res)
+    if not args.xla_only:
+        res["attention"] = att = attention_table(layers, interpret, measure, args.quick)
+        ok = [c for c in att["kernel"] if "us" in c]
+        best_att = min(ok, key=lambda c: c["us"]) if ok else None
+        print(
+            f"attention ({att['keys']} keys): XLA {att['xla_us']:.2f} us/layer"
+            + (
+                f", best kernel {best_att['us']:.2f} us: {best_att}" if best_att else ", no kernel config ran"
+            ),
+            flush=True,
+        )
         common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res)
     # One flow step: 18 layers, XLA's GEMMs and (per shape) the best kernel config.
     params = layer_params(layers)

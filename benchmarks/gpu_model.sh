@@ -15,7 +15,8 @@
 #   host's dispatch, the patch convolution's gap, command-buffer flags, split-K GEMMs; session 21:
 #   inference_gpu_s21, profile_gpu_s21. Retag the steps below before the next call.)
 #   1. flow_kernels_gpu_s25: the four expert GEMM shapes x 18 layers, XLA vs the kernel's config sweep,
-#      and one 18-layer flow step with XLA, the kernel's GEMMs and the one-kernel attention     (~150 s)
+#      the attention of 18 layers, XLA vs 6 tilings of the one-kernel attention, and one 18-layer flow
+#      step with XLA, the kernel's GEMMs and the one-kernel attention                             (~170 s)
 #   2. inference_gpu_s25{,_pallas}: sample_actions b1 with XLA's attention and with attn_impl="pallas",
 #      one after the other on the same card                                                      (~2 x 200 s)
 #   3. profile_gpu_s25: sample_actions and prefill, kernels by kind, the device timeline's gaps  (~200 s)
