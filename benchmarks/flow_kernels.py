@@ -9,8 +9,8 @@ one shape run in one jitted call (distinct weights, as the layers are), timed sy
 time per GEMM is set against the weight read at the copy bandwidth measured in the same call. Then each
 layer's attention (50 queries x 8 heads over a 1 024-key cache), XLA's `attend` against the one-kernel
 `pi05.nn.pallas_attention` in a few tilings. Then a whole flow step (18 expert layers: adaRMS norms,
-fused QKV, attention over a 1 018-key cache, O, the GeGLU MLP) with XLA's GEMMs, with the kernel's, and
-with XLA's GEMMs and the Pallas attention.
+fused QKV, attention over 1 018 keys in 1 024 slots, O, the GeGLU MLP) with XLA's GEMMs, with the
+kernel's, and with XLA's GEMMs and the Pallas attention.
 Writes benchmarks/results/flow_kernels_<platform><tag>.json.
 """
 
@@ -153,7 +153,8 @@ def ada(x, mod):
 def flow_step(mm, x, params, mods, caches, cos, sin, att=attend):
     """One Euler step's 18 expert layers (batch 1, `ROWS` tokens) over per-layer prefix caches;
     `mm` the GEMM, `att` the attention (`attend`'s signature)."""
-    mask = jnp.ones((1, ROWS, PREFIX + ROWS), bool)
+    slots = caches[0][0].shape[0]  # the model's flow buffer: prefix + expert keys, rounded up to 64
+    mask = jnp.broadcast_to(jnp.arange(slots) < PREFIX + ROWS, (1, ROWS, slots))
     for p, (ma, mf), (ck, cv) in zip(params, mods, caches, strict=True):
         h, g1 = ada(x, ma)
         y = mm(h, p["qkv"])
@@ -237,7 +238,8 @@ def main():
         for i in range(layers)
     ]
     caches = [
-        (jr.normal(jr.key(400 + i), (PREFIX + ROWS, 1, HEAD_DIM), jnp.bfloat16),) * 2 for i in range(layers)
+        (jr.normal(jr.key(400 + i), (-(-(PREFIX + ROWS) // 64) * 64, 1, HEAD_DIM), jnp.bfloat16),) * 2
+        for i in range(layers)
     ]
     pos = jnp.arange(ROWS, dtype=jnp.float32)[:, None] * 0.01
     cos, sin = jnp.cos(pos + jnp.zeros((1, HEAD_DIM))), jnp.sin(pos + jnp.zeros((1, HEAD_DIM)))
