@@ -190,7 +190,7 @@ def main():
         f"device {common.device_name()}  ceilings {ceil['matmul_bf16_tflops']:.0f} TFLOP/s, {bw:.2f} TB/s",
         flush=True,
     )
-    x = jr.normal(jr.key(9), (ROWS, 4096), jnp.bfloat16)
+    x = jr.normal(jr.key(9), (ROWS, max(k for k, _ in SHAPES.values())), jnp.bfloat16)
     res = {"ceilings": ceil, "rows": ROWS, "layers": layers, "gemm": {}, "step": {}}
     timeit = functools.partial(common.timeit, iters=args.iters)
 

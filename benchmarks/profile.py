@@ -54,16 +54,21 @@ def kind_of(name: str) -> str:
     return next((k for k, pat in _KINDS if pat.search(name)), "other")
 
 
+def load_trace(trace_dir: Path):
+    """The `jax.profiler.ProfileData` of the last trace written under ``trace_dir``."""
+    files = sorted(trace_dir.rglob("*.xplane.pb"))
+    if not files:
+        raise FileNotFoundError(f"no .xplane.pb under {trace_dir}")
+    return jax.profiler.ProfileData.from_file(str(files[-1]))
+
+
 def device_events(trace_dir: Path) -> tuple[list[tuple[str, float]], list[str]]:
     """(kernel name, duration µs) of every event on the device planes' stream lines, and the line names.
 
     On the CPU backend, the XLA ops of the executor threads (their sum can exceed wall time: threads
     run in parallel)."""
-    files = sorted(trace_dir.rglob("*.xplane.pb"))
-    if not files:
-        raise FileNotFoundError(f"no .xplane.pb under {trace_dir}")
-    data = jax.profiler.ProfileData.from_file(str(files[-1]))
-    streams, ops, lines, timed = [], [], [], []
+    data = load_trace(trace_dir)
+    streams, ops, lines = [], [], []
     on_cpu = not any(plane.name.startswith("/device:") for plane in data.planes)
     for plane in data.planes:
         if on_cpu and plane.name == "/host:CPU":
@@ -87,11 +92,21 @@ def device_events(trace_dir: Path) -> tuple[list[tuple[str, float]], list[str]]:
             evs = [(ev.name, ev.duration_ns / 1e3) for ev in line.events]
             if line.name.startswith("Stream"):
                 streams += evs
-                timed += [(ev.start_ns, ev.duration_ns, ev.name) for ev in line.events]
             elif line.name == "XLA Ops":
                 ops += evs
-    device_events.timed = timed  # (start ns, duration ns, name) on the stream lines, for `timeline`
     return streams or ops, lines
+
+
+def stream_events(trace_dir: Path) -> list[tuple[float, float, str]]:
+    """(start ns, duration ns, name) of every kernel on the device planes' stream lines (`timeline`)."""
+    return [
+        (ev.start_ns, ev.duration_ns, ev.name)
+        for plane in load_trace(trace_dir).planes
+        if plane.name.startswith("/device:")
+        for line in plane.lines
+        if line.name.startswith("Stream")
+        for ev in line.events
+    ]
 
 
 def timeline(timed: list[tuple[float, float, str]], calls: int, top: int = 8) -> dict:
@@ -139,10 +154,8 @@ def dispatch_ms(fn, args, calls: int = 20) -> float:
 def host_events(trace_dir: Path, top: int = 12) -> list[dict]:
     """The host planes' costliest event names in a trace (XLA's runtime: executable launch, thunks,
     command-buffer updates), total µs each; on a GPU run the host's share of a call shows here."""
-    files = sorted(trace_dir.rglob("*.xplane.pb"))
-    data = jax.profiler.ProfileData.from_file(str(files[-1]))
     tot = collections.Counter()
-    for plane in data.planes:
+    for plane in load_trace(trace_dir).planes:
         if plane.name.startswith("/device:"):
             continue
         for line in plane.lines:
@@ -169,8 +182,7 @@ def profile(fn, args, calls: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
             common.sync(fn(*args))
-        device_events(Path(d))
-        r["timeline"] = timeline(getattr(device_events, "timed", []), 1)
+        r["timeline"] = timeline(stream_events(Path(d)), 1)
         r["host_events_us"] = host_events(Path(d))
     r["dispatch_ms"] = dispatch_ms(fn, args)
     return r
