@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 
+from pi05.nn import flow_layer
 from pi05.nn.attention import attend
 from pi05.nn.pallas_attention import flow_attention
 from pi05.nn.skinny import skinny_partials
@@ -60,6 +61,21 @@ def device_us(fn, args, calls: int = 3) -> float:
                 common.sync(fn(*args))
         events, _ = bprofile.device_events(Path(d))
     return sum(us for _, us in events) / calls
+
+
+def device_by_kernel(fn, args, calls: int = 3) -> dict[str, float]:
+    """Device µs per call by kernel name (summed over its launches), largest first."""
+    for _ in range(2):
+        common.sync(fn(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(calls):
+                common.sync(fn(*args))
+        events, _ = bprofile.device_events(Path(d))
+    out: dict[str, float] = {}
+    for name, us in events:
+        out[name[:60]] = out.get(name[:60], 0.0) + us / calls
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def weights(k: int, n: int, layers: int, seed: int = 0) -> list:
@@ -174,10 +190,83 @@ def flow_step(mm, x, params, mods, caches, cos, sin, att=attend):
     return x
 
 
+# `pi05.nn.flow_layer.Tiles` to time: (block_n, block_k[, split]) per GEMM, (block_t, block_k) attention
+FUSED_TILES = {
+    "default": flow_layer.Tiles(),
+    "att64": flow_layer.Tiles(attention=(16, 128)),
+    "att_t32": flow_layer.Tiles(attention=(32, 64)),
+    "qkv32": flow_layer.Tiles(qkv=(32, 128)),
+    "split4": flow_layer.Tiles(o=(32, 128, 4), down=(32, 128, 4)),
+    "wide": flow_layer.Tiles(o=(64, 128, 4), gate_up=(64, 128), down=(64, 128, 4)),
+}
+TP = 64  # the fused layer's rows: 50 tokens padded to a power of two
+
+
+def fused_step(tiles, interpret, x, params, mods, caches, cos, sin):
+    """The flow step's 18 layers as `pi05.nn.flow_layer.expert_layer` (five kernels each), float32
+    residual; the caches' first `PREFIX` slots visible, the step's own keys read from the QKV output."""
+    slots = caches[0][0].shape[0]
+    mp = jnp.broadcast_to(jnp.arange(slots) < PREFIX, (1, TP, slots)).astype(jnp.int8)
+    ms = jnp.broadcast_to(jnp.arange(TP) < ROWS, (1, TP, TP)).astype(jnp.int8)
+    xp = jnp.pad(x.astype(jnp.float32)[None], ((0, 0), (0, TP - ROWS), (0, 0)))
+    rope = (cos[None], sin[None])
+    for p, (ma, mf), (ck, cv) in zip(params, mods, caches, strict=True):
+        xp = flow_layer.expert_layer(
+            xp,
+            p,
+            (ma.reshape(1, 3, WIDTH), mf.reshape(1, 3, WIDTH)),
+            rope,
+            (ck[None], cv[None]),
+            (mp, ms),
+            q_heads=HEADS,
+            kv_heads=1,
+            tiles=tiles,
+            interpret=interpret,
+        )
+    return xp[0, :ROWS].astype(jnp.bfloat16)
+
+
+def fused_table(args, interpret, measure, timeit, step_args) -> dict:
+    """The fused layer's flow step under each of `FUSED_TILES` (wall and device ms), and the device time by
+    kernel for the fastest."""
+    x, params, mods, caches, _, _ = step_args
+    pos = jnp.arange(TP, dtype=jnp.int32)[None, :] + PREFIX
+    cos, sin = (a[0] for a in flow_layer.rope_tables(pos, HEAD_DIM))
+    names = ["default"] if args.quick else list(FUSED_TILES)
+    out: dict = {}
+    for name in names:
+        f = jax.jit(functools.partial(fused_step, FUSED_TILES[name], interpret))
+        try:
+            t0 = time.perf_counter()
+            f = f.lower(x, params, mods, caches, cos, sin).compile()
+            c_s = time.perf_counter() - t0
+            t = timeit(f, x, params, mods, caches, cos, sin)
+            dev = measure(f, x, params, mods, caches, cos, sin) / 1e3
+        except Exception as e:  # a tiling Triton cannot compile: record it, go on
+            out[name] = {"error": str(e).splitlines()[0][:300]}
+            print(f"fused {name}: failed: {out[name]['error']}", flush=True)
+            continue
+        out[name] = {"median_ms": t["median_ms"], "min_ms": t["min_ms"], "device_ms": dev, "compile_s": c_s}
+        print(
+            f"flow step, fused {name}: device {dev:.3f} ms, wall median {t['median_ms']:.3f} ms", flush=True
+        )
+        out[name]["_f"] = f
+    ok = {k: v for k, v in out.items() if "device_ms" in v}
+    if ok and jax.devices()[0].platform == "gpu":
+        best = min(ok, key=lambda k: ok[k]["device_ms"])
+        out["best"] = best
+        out["by_kernel_us"] = device_by_kernel(ok[best]["_f"], (x, params, mods, caches, cos, sin))
+        print(f"fused {best}, device us per step by kernel: {out['by_kernel_us']}", flush=True)
+    for v in ok.values():
+        v.pop("_f")
+    return out
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="CPU smoke: interpreted kernel, 2 layers, one config")
     p.add_argument("--xla-only", action="store_true", help="XLA's GEMMs only (for an XLA_FLAGS variant)")
+    p.add_argument("--step-only", action="store_true", help="skip the GEMM and attention tables")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--tag", default="")
     args = p.parse_args()
@@ -198,7 +287,7 @@ def main():
         return device_us(fn, a) if on_gpu else timeit(fn, *a)["min_ms"] * 1e3
 
     best = {}
-    for name, (k, n) in SHAPES.items():
+    for name, (k, n) in SHAPES.items() if not args.step_only else ():
         ws, xk = weights(k, n, layers), x[:, :k]
         floor_us = k * n * 2 / (bw * 1e12) * 1e6
         t = measure(gemm_chain(xla_mm), xk, ws)
@@ -219,7 +308,7 @@ def main():
                 print(f"         best kernel {b['us']:.2f} us/GEMM: {best[name]}", flush=True)
         res["gemm"][name] = row
         common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res)
-    if not args.xla_only:
+    if not args.xla_only and not args.step_only:
         res["attention"] = att = attention_table(layers, interpret, measure, args.quick)
         ok = [c for c in att["kernel"] if "us" in c]
         best_att = min(ok, key=lambda c: c["us"]) if ok else None
@@ -254,7 +343,9 @@ def main():
 
         variants["kernel"] = mixed
     variants = {k: (mm, attend) for k, mm in variants.items()}
-    if not args.xla_only:  # XLA's GEMMs with the one-kernel attention (`pi05.nn.pallas_attention`)
+    if (
+        not args.xla_only and not args.step_only
+    ):  # XLA's GEMMs with the one-kernel attention (`pi05.nn.pallas_attention`)
         variants["pallas_attention"] = (xla_mm, functools.partial(flow_attention, interpret=interpret))
     outs = {}
     for vname, (mm, att) in variants.items():
@@ -287,6 +378,8 @@ def main():
             f"kernel vs XLA: max |diff| {res['step']['max_abs_diff']:.4f} "
             f"of max {res['step']['ref_max_abs']:.2f}"
         )
+    if not args.xla_only:  # the five-kernel layer (`pi05.nn.flow_layer`)
+        res["fused"] = fused_table(args, interpret, measure, timeit, (xs, params, mods, caches, cos, sin))
     w_bytes = sum(k * n * 2 for k, n in SHAPES.values()) * layers
     res["step"]["weight_read_floor_ms"] = w_bytes / (bw * 1e12) * 1e3
     print("saved", common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res))

@@ -86,6 +86,12 @@ def main():
     p.add_argument("--config", default="pi05")
     p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn", "pallas"])
+    p.add_argument(
+        "--flow",
+        default="xla",
+        choices=["xla", "fused"],
+        help="flow steps' expert layers (VLAConfig.flow_impl)",
+    )
     p.add_argument("--batches", default="1,8")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--image-size", type=int, default=None)
@@ -110,7 +116,9 @@ def main():
     if args.conv_stem:
         common.use_conv_stem()
     cfg = zoo.config(args.config)
-    cfg = dataclasses.replace(cfg, dtype=args.dtype, attn_impl=args.attn, unroll=args.unroll)
+    cfg = dataclasses.replace(
+        cfg, dtype=args.dtype, attn_impl=args.attn, flow_impl=args.flow, unroll=args.unroll
+    )
     if args.image_size:
         cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, image_size=args.image_size))
     if cfg.max_token_len < 200 + args.subtask_tokens and args.config == "pi05":
@@ -119,7 +127,8 @@ def main():
     unstack = (args.unroll and not args.stacked) or args.unstack
     print(
         f"device {common.device_name()}  config {cfg.name}  dtype {args.dtype}  "
-        f"attn {args.attn}  unroll {args.unroll}  layers {'unstacked' if unstack else 'stacked'}",
+        f"attn {args.attn}  flow {args.flow}  unroll {args.unroll}  "
+        f"layers {'unstacked' if unstack else 'stacked'}",
         flush=True,
     )
     ceil = common.ceilings() if jax.devices()[0].platform == "gpu" else common.ceilings(n=1024, copy_gb=0.25)
@@ -142,7 +151,10 @@ def main():
         )
     )
     pre = jax.jit(lambda m, o: prefill(m, o)[2])
-    rows, results = [], {"config": cfg.name, "dtype": args.dtype, "attn": args.attn, "ceilings": ceil}
+    rows, results = (
+        [],
+        {"config": cfg.name, "dtype": args.dtype, "attn": args.attn, "flow": args.flow, "ceilings": ceil},
+    )
     results["layers"] = "unstacked" if unstack else "stacked"
     results["unroll"] = args.unroll
     for b in [int(x) for x in args.batches.split(",")]:

@@ -15,23 +15,35 @@ from pi05.siglip import siglip_preset
 from recipes import zoo
 
 
-def small_config(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
+def small_config(
+    name: str = "pi05-dummy",
+    image_size: int = 28,
+    horizon: int = 4,
+    max_token_len: int = 16,
+    head_dim: int = 16,
+):
     """The config of `small`: the dummy at a small image size (4 patches per camera), 2 layers."""
     return dataclasses.replace(
         zoo.config(name),
         name=f"{name}-small",
         vision=siglip_preset("mu/14", image_size=image_size),
-        backbone=gemma_preset("dummy", depth=2),
-        expert=None if zoo.config(name).expert is None else gemma_preset("dummy", depth=2),
+        backbone=gemma_preset("dummy", depth=2, head_dim=head_dim),
+        expert=None if zoo.config(name).expert is None else gemma_preset("dummy", depth=2, head_dim=head_dim),
         action_horizon=horizon,
         max_token_len=max_token_len,
     )
 
 
 @functools.cache
-def small(name: str = "pi05-dummy", image_size: int = 28, horizon: int = 4, max_token_len: int = 16):
+def small(
+    name: str = "pi05-dummy",
+    image_size: int = 28,
+    horizon: int = 4,
+    max_token_len: int = 16,
+    head_dim: int = 16,
+):
     """A dummy model at a small image size (4 patches per camera) with non-zero adaRMS gates."""
-    model = zoo.build(small_config(name, image_size, horizon, max_token_len), key=jr.key(0))
+    model = zoo.build(small_config(name, image_size, horizon, max_token_len, head_dim), key=jr.key(0))
     # Zero-initialised tensors (adaRMS modulation, SigLIP head, biases, norm scales) would hide information
     # flow: give them values, as the oracle's generator did; the other tensors keep their init.
     leaves, treedef = jax.tree.flatten(model)
