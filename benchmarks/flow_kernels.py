@@ -193,11 +193,14 @@ def flow_step(mm, x, params, mods, caches, cos, sin, att=attend):
 # `pi05.nn.flow_layer.Tiles` to time: (block_n, block_k[, split]) per GEMM, (block_t, block_k) attention
 FUSED_TILES = {
     "default": flow_layer.Tiles(),
-    "att64": flow_layer.Tiles(attention=(16, 128)),
-    "att_t32": flow_layer.Tiles(attention=(32, 64)),
+    "att_k128": flow_layer.Tiles(attention=(64, 128, 16, 64)),
+    "att_t32": flow_layer.Tiles(attention=(32, 64, 16, 64)),
+    "att_c8": flow_layer.Tiles(attention=(64, 64, 8, 128)),
     "qkv32": flow_layer.Tiles(qkv=(32, 128)),
     "split4": flow_layer.Tiles(o=(32, 128, 4), down=(32, 128, 4)),
     "wide": flow_layer.Tiles(o=(64, 128, 4), gate_up=(64, 128), down=(64, 128, 4)),
+    "one_pass": flow_layer.Tiles(one_pass=True),
+    "one_pass_qkv32": flow_layer.Tiles(qkv=(32, 128), one_pass=True),
 }
 TP = 64  # the fused layer's rows: 50 tokens padded to a power of two
 

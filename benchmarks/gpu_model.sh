@@ -9,17 +9,14 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Next call (session 25): the flow step with the
-# one-kernel attention (pi05.nn.pallas_attention, not yet run on a GPU) and the split-K GEMMs:
-#   (session 24: flow_kernels_gpu_s24b, profile_gpu_s24{,b,c_*,d_*}, inference_gpu_s24{d,e}_*, H200: the
-#   host's dispatch, the patch convolution's gap, command-buffer flags, split-K GEMMs; session 21:
-#   inference_gpu_s21, profile_gpu_s21. Retag the steps below before the next call.)
-#   1. flow_kernels_gpu_s25: the four expert GEMM shapes x 18 layers, XLA vs the kernel's config sweep,
-#      the attention of 18 layers, XLA vs 6 tilings of the one-kernel attention, and one 18-layer flow
-#      step with XLA, the kernel's GEMMs and the one-kernel attention                             (~170 s)
-#   2. inference_gpu_s25{,_pallas}: sample_actions b1 with XLA's attention and with attn_impl="pallas",
-#      one after the other on the same card                                                      (~2 x 200 s)
-#   3. profile_gpu_s25: sample_actions and prefill, kernels by kind, the device timeline's gaps  (~200 s)
+# Steps (results in benchmarks/results/<name>.json). Next call (session 25, second): the five-kernel
+# expert layer (`pi05.nn.flow_layer`, `flow_impl="fused"`) in the flow step and in `sample_actions`:
+#   (session 25, first call: flow_kernels_gpu_s25, inference_gpu_s25{,_pallas}, H200: the split-K GEMMs,
+#   the one-kernel attention (slower than XLA's: 24.7 against 19.7 us a layer); session 24:
+#   flow_kernels_gpu_s24b, profile_gpu_s24*, inference_gpu_s24{d,e}_*. Retag the steps before a call.)
+#   1. flow_kernels_gpu_s25b: one 18-layer flow step, XLA against the fused layer in its tilings (~90 s)
+#   2. inference_gpu_s25b_fused: sample_actions b1 with flow_impl="fused" at step 1's best tiling (~200 s)
+#   3. inference_gpu_s25b: the same with XLA's flow steps, same card                            (~200 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -43,9 +40,11 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step flow_kernels_gpu_s25 150 python benchmarks/flow_kernels.py --tag _s25
-step inference_gpu_s25 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25
-step inference_gpu_s25_pallas 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer \
-  --attn pallas --tag _s25_pallas
-step profile_gpu_s25 200 python benchmarks/profile.py --fns sample_actions,prefill --calls 5 --tag _s25
+step flow_kernels_gpu_s25b 80 python benchmarks/flow_kernels.py --step-only --tag _s25b
+best=$(python -c "import json; print(json.load(open('benchmarks/results/flow_kernels_gpu_s25b.json'))['fused']['best'])" \
+  2>/dev/null || echo default)
+echo "fused tiling: $best"
+step inference_gpu_s25b_fused 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer --flow fused \
+  --flow-tiles "$best" --tag _s25b_fused
+step inference_gpu_s25b 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25b
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

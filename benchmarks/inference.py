@@ -102,6 +102,11 @@ def main():
         action="store_true",
         help="SigLIP's patch embedding as the convolution (before session 24)",
     )
+    p.add_argument(
+        "--flow-tiles",
+        default=None,
+        help="with --flow fused: a tiling named in benchmarks/flow_kernels.py's FUSED_TILES",
+    )
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
     p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
     p.add_argument(
@@ -115,6 +120,14 @@ def main():
 
     if args.conv_stem:
         common.use_conv_stem()
+    if args.flow_tiles:
+        from pi05 import fused_flow
+
+        try:
+            from benchmarks.flow_kernels import FUSED_TILES
+        except ImportError:  # run as a script
+            from flow_kernels import FUSED_TILES  # type: ignore[no-redef]
+        fused_flow.TILES = FUSED_TILES[args.flow_tiles]
     cfg = zoo.config(args.config)
     cfg = dataclasses.replace(
         cfg, dtype=args.dtype, attn_impl=args.attn, flow_impl=args.flow, unroll=args.unroll
@@ -153,7 +166,14 @@ def main():
     pre = jax.jit(lambda m, o: prefill(m, o)[2])
     rows, results = (
         [],
-        {"config": cfg.name, "dtype": args.dtype, "attn": args.attn, "flow": args.flow, "ceilings": ceil},
+        {
+            "config": cfg.name,
+            "dtype": args.dtype,
+            "attn": args.attn,
+            "flow": args.flow,
+            "flow_tiles": args.flow_tiles,
+            "ceilings": ceil,
+        },
     )
     results["layers"] = "unstacked" if unstack else "stacked"
     results["unroll"] = args.unroll

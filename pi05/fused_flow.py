@@ -26,12 +26,15 @@ from pi05.nn.norm import AdaRMSNorm, Modulation, RMSNorm
 if TYPE_CHECKING:
     from pi05.vla import VLA, Observation
 
-KEY_BLOCK = 64  # the attention's key block: the prefix cache is padded to a multiple of it
+KEY_BLOCK = 64  # the prefix cache is padded to a multiple of it (and of the attention's key block)
+TILES = (
+    flow_layer.Tiles()
+)  # the tilings `fused_velocity` starts from (`benchmarks/inference.py --flow-tiles`)
 
 
 def tiles_for(d: int, head_dim: int, mlp: int, tp: int) -> flow_layer.Tiles:
     """The default tilings, narrowed where a small model's dims are smaller than a tile."""
-    t = flow_layer.Tiles()
+    t = TILES
 
     def fit(block, dim):
         while block > 16 and dim % block:
@@ -43,13 +46,14 @@ def tiles_for(d: int, head_dim: int, mlp: int, tp: int) -> flow_layer.Tiles:
     on, ok, osp = t.o
     gn, gk = t.gate_up
     dn, dk, dsp = t.down
-    bt, bk = t.attention
+    bt, bk, ct, ch = t.attention
     return flow_layer.Tiles(
         qkv=(fit(qn, half), fit(qk, d)),
-        attention=(min(bt, tp), bk),
+        attention=(min(bt, tp), bk, min(ct, tp), min(ch, head_dim)),
         o=(fit(on, d), fit(ok, d), osp),
         gate_up=(fit(gn, mlp), fit(gk, d)),
         down=(fit(dn, d), fit(dk, mlp // dsp), dsp),
+        one_pass=t.one_pass,
     )
 
 
@@ -101,7 +105,8 @@ def fused_velocity(
     t = head_t = cfg.head.suffix_len(cfg.action_horizon)  # type: ignore[union-attr]
     tp = max(16, pl_next_pow2(t))
     s = cache.capacity
-    sp = -(-s // KEY_BLOCK) * KEY_BLOCK
+    block = max(KEY_BLOCK, TILES.attention[1])
+    sp = -(-s // block) * block
     if visible.shape != (b, s):
         raise ValueError(f"visible: expected shape {(b, s)}, got {visible.shape}")
 
@@ -125,7 +130,7 @@ def fused_velocity(
     positions = start[:, None] + jnp.arange(tp, dtype=jnp.int32)[None, :]
     rope = flow_layer.rope_tables(positions, ex.head_dim)
     tiles = tiles_for(ex.width, ex.head_dim, ex.mlp_dim, tp)
-    interpret = jax.devices()[0].platform != "gpu"
+    interpret = _interpret()
     final_norm = model.llm.final_norms[1]
 
     def velocity(x_t: Float[Array, "b h a"], time, modulation: StreamModulation | None = None):
@@ -159,6 +164,11 @@ def fused_velocity(
         return head.velocity(present(out), cfg.action_horizon).astype(jnp.float32)
 
     return velocity
+
+
+def _interpret() -> bool:
+    """Pallas's interpreter off a GPU."""
+    return jax.devices()[0].platform != "gpu"
 
 
 def pl_next_pow2(n: int) -> int:

@@ -47,11 +47,8 @@ def _gelu_tanh(a):
     return 0.5 * a * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (a + 0.044715 * a * a * a)))
 
 
-def _norm_pair_kernel(x_ref, m_ref, wa_ref, wb_ref, *refs, block_k, epilogue, rope_heads, q_heads, q_scale):
-    if epilogue == "rope":
-        cos_ref, sin_ref, o_ref = refs
-    else:
-        (o_ref,) = refs
+def _two_pass(x_ref, m_ref, wa_ref, wb_ref, block_k, zero):
+    """The norm's statistics over x first, then the GEMM of the normalised rows."""
     tp, d = x_ref.shape[1], x_ref.shape[2]
     steps = d // block_k
 
@@ -72,9 +69,45 @@ def _norm_pair_kernel(x_ref, m_ref, wa_ref, wb_ref, *refs, block_k, epilogue, ro
         a2 = a2 + jnp.dot(h, wb_ref[sl, :], preferred_element_type=jnp.float32)
         return a1, a2
 
+    return jax.lax.fori_loop(0, steps, body, (zero, zero))
+
+
+def _norm_pair_kernel(
+    x_ref, m_ref, wa_ref, wb_ref, *refs, block_k, epilogue, rope_heads, q_heads, q_scale, one_pass
+):
+    if epilogue == "rope":
+        cos_ref, sin_ref, o_ref = refs
+    else:
+        (o_ref,) = refs
+    tp, d = x_ref.shape[1], x_ref.shape[2]
+    steps = d // block_k
     bn = wa_ref.shape[1]
     zero = jnp.zeros((tp, bn), jnp.float32)
-    a1, a2 = jax.lax.fori_loop(0, steps, body, (zero, zero))
+    if one_pass:
+        # rms(x)·(1+scale)·W + shift·W = rstd ⊙ ((x·(1+scale))·W) + shift·W: the row statistics come from
+        # the same loads as the GEMM, so x is read once (the shift's product runs on 16 repeated rows).
+        def body1(i, carry):
+            a1, a2, s1, s2, ss = carry
+            sl = pl.ds(i * block_k, block_k)
+            xs = x_ref[0, :, sl]
+            ss = ss + jnp.sum(xs * xs, axis=1)
+            h = (xs * (1.0 + m_ref[0, 0, sl])[None, :]).astype(wa_ref.dtype)
+            sh = jnp.broadcast_to(m_ref[0, 1, sl][None, :], (16, block_k)).astype(wa_ref.dtype)
+            wa, wb = wa_ref[sl, :], wb_ref[sl, :]
+            a1 = a1 + jnp.dot(h, wa, preferred_element_type=jnp.float32)
+            a2 = a2 + jnp.dot(h, wb, preferred_element_type=jnp.float32)
+            s1 = s1 + jnp.dot(sh, wa, preferred_element_type=jnp.float32)
+            s2 = s2 + jnp.dot(sh, wb, preferred_element_type=jnp.float32)
+            return a1, a2, s1, s2, ss
+
+        z16 = jnp.zeros((16, bn), jnp.float32)
+        init = (zero, zero, z16, z16, jnp.zeros((tp,), jnp.float32))
+        a1, a2, s1, s2, ss = jax.lax.fori_loop(0, steps, body1, init)
+        rstd = jax.lax.rsqrt(ss / d + EPS)[:, None]
+        a1 = a1 * rstd + (jnp.sum(s1, axis=0) * (1.0 / 16))[None, :]
+        a2 = a2 * rstd + (jnp.sum(s2, axis=0) * (1.0 / 16))[None, :]
+    else:
+        a1, a2 = _two_pass(x_ref, m_ref, wa_ref, wb_ref, block_k, zero)
     if epilogue == "geglu":
         o_ref[0] = (_gelu_tanh(a1) * a2).astype(o_ref.dtype)
         return
@@ -108,6 +141,7 @@ def norm_pair_matmul(
     block_k: int = 128,
     num_warps: int = 4,
     num_stages: int = 3,
+    one_pass: bool = False,
     interpret: bool = False,
 ) -> Array:
     """`rms(x)·(1+scale)+shift` (mod rows 0, 1) times `w`, columns paired within each of `groups` groups.
@@ -115,6 +149,8 @@ def norm_pair_matmul(
     "rope": `w` is `groups` heads of width `h` (queries, then keys, then values); out `[b, groups, tp, h]`
     in `w`'s dtype, RoPE (`cos`, `sin`: `[b, tp, h/2]`) on the first `rope_heads` heads and the queries'
     scale on the first `q_heads`. "geglu": `w` is `[gate | up]`; out `gelu(gate)·up`, `[b, tp, e/2]`.
+    `one_pass`: the row statistics from the GEMM's own loads (x read once; the normalised rows are not
+    rounded to bf16 before the GEMM, `x·(1+scale)` is).
     """
     b, tp, d = x.shape
     e = w.shape[1]
@@ -155,6 +191,7 @@ def norm_pair_matmul(
         rope_heads=rope_heads,
         q_heads=q_heads,
         q_scale=float(width) ** -0.5,
+        one_pass=one_pass,
     )
     return pl.pallas_call(
         kernel,
@@ -167,33 +204,47 @@ def norm_pair_matmul(
     )(*args)
 
 
-def _attend_kernel(q_ref, kn_ref, vn_ref, kc_ref, vc_ref, mp_ref, ms_ref, o_ref, *, block_k):
-    q = q_ref[0, 0]  # [bt, h], pre-scaled and turned
+def _softmax_block(q, ks, vs, keep):
+    """One key block's unnormalised softmax: (p·v, row max, row sum), masked keys out."""
+    logits = jnp.dot(q, ks.T, preferred_element_type=jnp.float32)
+    logits = jnp.where(keep != 0, logits, _NEG)
+    row_max = logits.max(axis=1)
+    p = jnp.where(keep != 0, jnp.exp(logits - row_max[:, None]), 0.0)
+    acc = jnp.dot(p.astype(vs.dtype), vs, preferred_element_type=jnp.float32)
+    return acc, row_max, p.sum(axis=1)
 
-    def update(carry, ks, vs, keep):
-        acc, run_max, run_sum = carry
-        logits = jnp.dot(q, ks.T, preferred_element_type=jnp.float32)
-        logits = jnp.where(keep != 0, logits, _NEG)
-        new_max = jnp.maximum(run_max, logits.max(axis=1))
-        scale = jnp.exp(run_max - new_max)
-        p = jnp.where(keep != 0, jnp.exp(logits - new_max[:, None]), 0.0)
-        run_sum = run_sum * scale + p.sum(axis=1)
-        acc = acc * scale[:, None] + jnp.dot(p.astype(vs.dtype), vs, preferred_element_type=jnp.float32)
-        return acc, new_max, run_sum
+
+def _attend_part_kernel(q_ref, kn_ref, vn_ref, kc_ref, vc_ref, mp_ref, ms_ref, acc_ref, max_ref, sum_ref):
+    # Split s < S - 1 takes cache keys [s·block_k, (s+1)·block_k); the last split the step's own keys.
+    q = q_ref[0, 0]  # [bt, h], pre-scaled and turned
+    s = pl.program_id(3)
+
+    def cache_part():
+        return _softmax_block(q, kc_ref[0], vc_ref[0], mp_ref[0])
+
+    def self_part():
+        return _softmax_block(q, kn_ref[0, 0], vn_ref[0, 0], ms_ref[0])
+
+    acc, row_max, row_sum = jax.lax.cond(s < pl.num_programs(3) - 1, cache_part, self_part)
+    acc_ref[0, 0, 0] = acc
+    max_ref[0, 0, 0] = row_max
+    sum_ref[0, 0, 0] = row_sum
+
+
+def _combine_kernel(acc_ref, max_ref, sum_ref, o_ref):
+    splits, bt, h = acc_ref.shape[2], acc_ref.shape[3], acc_ref.shape[4]
+    top = jax.lax.fori_loop(
+        0, splits, lambda i, m: jnp.maximum(m, max_ref[0, 0, i]), jnp.full((bt,), _NEG, jnp.float32)
+    )
 
     def body(i, carry):
-        sl = pl.ds(i * block_k, block_k)
-        return update(carry, kc_ref[0, sl, :], vc_ref[0, sl, :], mp_ref[0, :, sl])
+        acc, total = carry
+        w = jnp.exp(max_ref[0, 0, i] - top)
+        return acc + acc_ref[0, 0, i] * w[:, None], total + sum_ref[0, 0, i] * w
 
-    bt, h = q.shape
-    init = (
-        jnp.zeros((bt, h), jnp.float32),
-        jnp.full((bt,), _NEG, jnp.float32),
-        jnp.zeros((bt,), jnp.float32),
-    )
-    carry = jax.lax.fori_loop(0, kc_ref.shape[1] // block_k, body, init)
-    acc, _, run_sum = update(carry, kn_ref[0, 0], vn_ref[0, 0], ms_ref[0])
-    o_ref[0] = (acc / jnp.maximum(run_sum, 1e-30)[:, None]).astype(o_ref.dtype)
+    init = (jnp.zeros((bt, h), jnp.float32), jnp.zeros((bt,), jnp.float32))
+    acc, total = jax.lax.fori_loop(0, splits, body, init)
+    o_ref[0] = (acc / jnp.maximum(total, 1e-30)[:, None]).astype(o_ref.dtype)
 
 
 def flow_attend(
@@ -204,21 +255,34 @@ def flow_attend(
     mask_self: Int[Array, "bs ts ts2"],
     *,
     q_heads: int,
-    block_t: int = 16,
+    block_t: int = 64,
     block_k: int = 64,
+    combine_t: int = 16,
+    combine_h: int = 64,
     num_warps: int = 4,
     num_stages: int = 2,
     interpret: bool = False,
 ) -> Float[Array, "b tp nh"]:
-    """Attention of `norm_pair_matmul`'s queries over the cache, then over the step's own keys and values.
+    """Attention of `norm_pair_matmul`'s queries over the cache and the step's own keys and values.
 
-    `qkv` heads: `q_heads` queries, `kh` keys, `kh` values. The masks are int8 (nonzero: visible), one row
-    per token. A row that sees nothing returns zeros. Out `[b, tp, q_heads · h]`, heads minor."""
+    Split over keys (flash decoding): one program per head, row block and `block_k` cache keys, plus one
+    split for the step's own keys (straight from `qkv`), each a single block, so every program is one
+    load and two small GEMMs; a second kernel merges the splits' softmaxes. (A loop over the ~1 000 keys
+    in one program per row block is latency-bound: ~25 µs a layer on an H200, `flow_kernels.py`.)
+    `qkv` heads: `q_heads` queries, `kh` keys, `kh` values. The masks are int8 (nonzero: visible), one
+    row per token. A row that sees nothing returns zeros. Out `[b, tp, q_heads · h]`, heads minor."""
     b, groups, tp, h = qkv.shape
     sp, kh = k_cache.shape[1], k_cache.shape[2]
     if groups != q_heads + 2 * kh or q_heads % kh:
         raise ValueError(f"flow_attend: qkv expected {q_heads} + 2 x {kh} heads, got {groups}")
-    if k_cache.shape != (b, sp, kh, h) or v_cache.shape != k_cache.shape or sp % block_k or tp % block_t:
+    if (
+        k_cache.shape != (b, sp, kh, h)
+        or v_cache.shape != k_cache.shape
+        or sp % block_k
+        or tp % block_t
+        or tp % combine_t
+        or h % min(combine_h, h)
+    ):
         raise ValueError(
             f"flow_attend: caches expected ({b}, sp, {kh}, {h}) with sp % {block_k} == 0 and tp % {block_t} "
             f"== 0, got {k_cache.shape}, {v_cache.shape}, tp {tp}"
@@ -231,23 +295,54 @@ def flow_attend(
     rep = q_heads // kh
     kc = k_cache.reshape(b, sp, kh * h)
     vc = v_cache.reshape(b, sp, kh * h)
-    return pl.pallas_call(
-        functools.partial(_attend_kernel, block_k=block_k),
-        grid=(b, q_heads, tp // block_t),
+    splits = sp // block_k + 1
+    last = splits - 2  # the self split's cache block index is clamped (its program does not read it)
+    rows = tp // block_t
+
+    def cache_block(i, n, r, s):
+        return (i, jnp.minimum(s, last), n // rep)
+
+    part = jax.ShapeDtypeStruct
+    acc, top, total = pl.pallas_call(
+        _attend_part_kernel,
+        grid=(b, q_heads, rows, splits),
         in_specs=[
-            pl.BlockSpec((1, 1, block_t, h), lambda i, n, r: (i, n, r, 0)),
-            pl.BlockSpec((1, 1, tp, h), lambda i, n, r: (i, q_heads + n // rep, 0, 0)),
-            pl.BlockSpec((1, 1, tp, h), lambda i, n, r: (i, q_heads + kh + n // rep, 0, 0)),
-            pl.BlockSpec((1, sp, h), lambda i, n, r: (i, 0, n // rep)),
-            pl.BlockSpec((1, sp, h), lambda i, n, r: (i, 0, n // rep)),
-            pl.BlockSpec((1, block_t, sp), lambda i, n, r: (i, r, 0)),
-            pl.BlockSpec((1, block_t, tp), lambda i, n, r: (i, r, 0)),
+            pl.BlockSpec((1, 1, block_t, h), lambda i, n, r, s: (i, n, r, 0)),
+            pl.BlockSpec((1, 1, tp, h), lambda i, n, r, s: (i, q_heads + n // rep, 0, 0)),
+            pl.BlockSpec((1, 1, tp, h), lambda i, n, r, s: (i, q_heads + kh + n // rep, 0, 0)),
+            pl.BlockSpec((1, block_k, h), cache_block),
+            pl.BlockSpec((1, block_k, h), cache_block),
+            pl.BlockSpec((1, block_t, block_k), lambda i, n, r, s: (i, r, jnp.minimum(s, last))),
+            pl.BlockSpec((1, block_t, tp), lambda i, n, r, s: (i, r, 0)),
         ],
-        out_specs=pl.BlockSpec((1, block_t, h), lambda i, n, r: (i, r, n)),
-        out_shape=jax.ShapeDtypeStruct((b, tp, q_heads * h), qkv.dtype),
+        out_specs=[
+            pl.BlockSpec((1, 1, 1, block_t, h), lambda i, n, r, s: (i, n, s, r, 0)),
+            pl.BlockSpec((1, 1, 1, block_t), lambda i, n, r, s: (i, n, s, r)),
+            pl.BlockSpec((1, 1, 1, block_t), lambda i, n, r, s: (i, n, s, r)),
+        ],
+        out_shape=[
+            part((b, q_heads, splits, tp, h), jnp.float32),
+            part((b, q_heads, splits, tp), jnp.float32),
+            part((b, q_heads, splits, tp), jnp.float32),
+        ],
         interpret=interpret,
         compiler_params=_params(interpret, num_warps, num_stages),
     )(qkv, qkv, qkv, kc, vc, mask_prefix, mask_self)
+    ch = min(combine_h, h)
+    per_head = h // ch
+    return pl.pallas_call(
+        _combine_kernel,
+        grid=(b, q_heads, tp // combine_t, per_head),
+        in_specs=[
+            pl.BlockSpec((1, 1, splits, combine_t, ch), lambda i, n, r, c: (i, n, 0, r, c)),
+            pl.BlockSpec((1, 1, splits, combine_t), lambda i, n, r, c: (i, n, 0, r)),
+            pl.BlockSpec((1, 1, splits, combine_t), lambda i, n, r, c: (i, n, 0, r)),
+        ],
+        out_specs=pl.BlockSpec((1, combine_t, ch), lambda i, n, r, c: (i, r, n * per_head + c)),
+        out_shape=jax.ShapeDtypeStruct((b, tp, q_heads * h), qkv.dtype),
+        interpret=interpret,
+        compiler_params=_params(interpret, 4, 2),
+    )(acc, top, total)
 
 
 def _matmul_residual_kernel(a_ref, w_ref, m_ref, x_ref, o_ref, *, block_k, atomic):
@@ -323,13 +418,15 @@ def rope_tables(positions: Int[Array, "b tp"], head_dim: int, max_wavelength: fl
 
 
 class Tiles(eqx.Module):
-    """The kernels' tilings (static): `(block_n, block_k, split)` per GEMM, `(block_t, block_k)` attention."""
+    """The kernels' tilings (static): `(block_n, block_k[, split])` per GEMM; the attention's `(block_t,
+    block_k, combine_t, combine_h)` (rows and keys per program, the merge's rows and columns)."""
 
     qkv: tuple[int, int] = eqx.field(static=True, default=(16, 128))
-    attention: tuple[int, int] = eqx.field(static=True, default=(16, 64))
+    attention: tuple[int, int, int, int] = eqx.field(static=True, default=(64, 64, 16, 64))
     o: tuple[int, int, int] = eqx.field(static=True, default=(32, 128, 2))
     gate_up: tuple[int, int] = eqx.field(static=True, default=(32, 128))
     down: tuple[int, int, int] = eqx.field(static=True, default=(32, 128, 2))
+    one_pass: bool = eqx.field(static=True, default=False)  # see `norm_pair_matmul`
 
 
 def expert_layer(
@@ -367,14 +464,34 @@ def expert_layer(
         sin=rope[1],
         block_n=qn,
         block_k=qk,
+        one_pass=tiles.one_pass,
         interpret=interpret,
     )
-    bt, bk = tiles.attention
-    a = flow_attend(qkv, *cache, *masks, q_heads=q_heads, block_t=bt, block_k=bk, interpret=interpret)
+    bt, bk, ct, ch = tiles.attention
+    a = flow_attend(
+        qkv,
+        *cache,
+        *masks,
+        q_heads=q_heads,
+        block_t=bt,
+        block_k=bk,
+        combine_t=ct,
+        combine_h=ch,
+        interpret=interpret,
+    )
     on, ok, osp = tiles.o
     x = matmul_residual(x, a, weights["o"], attn_mod, block_n=on, block_k=ok, split=osp, interpret=interpret)
     gn, gk = tiles.gate_up
-    h = norm_pair_matmul(x, ffw_mod, weights["gate_up"], "geglu", block_n=gn, block_k=gk, interpret=interpret)
+    h = norm_pair_matmul(
+        x,
+        ffw_mod,
+        weights["gate_up"],
+        "geglu",
+        block_n=gn,
+        block_k=gk,
+        one_pass=tiles.one_pass,
+        interpret=interpret,
+    )
     dn, dk, dsp = tiles.down
     return matmul_residual(
         x, h, weights["down"], ffw_mod, block_n=dn, block_k=dk, split=dsp, interpret=interpret

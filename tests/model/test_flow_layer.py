@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -12,7 +14,9 @@ from pi05.nn import flow_layer
 from pi05.nn.norm import Modulation
 
 D, HEADS, KV, HD, MLP = 64, 2, 1, 32, 128
-TILES = flow_layer.Tiles(qkv=(16, 32), attention=(16, 32), o=(16, 32, 2), gate_up=(16, 32), down=(16, 32, 2))
+TILES = flow_layer.Tiles(
+    qkv=(16, 32), attention=(16, 32, 16, 16), o=(16, 32, 2), gate_up=(16, 32), down=(16, 32, 2)
+)
 
 
 def _setup(b, t, s, seed=0):
@@ -38,7 +42,7 @@ def _reference(block, x, mods, cache, visible, start, self_mask):
     return out[0]
 
 
-def _kernels(block, x, mods, cache, visible, start, self_mask, dtype, tp=16, sp=64):
+def _kernels(block, x, mods, cache, visible, start, self_mask, dtype, tp=16, sp=64, tiles=TILES):
     b, t, _ = x.shape
     s = cache[0].shape[1]
     xp = jnp.pad(x, ((0, 0), (0, tp - t), (0, 0))).astype(jnp.float32)
@@ -61,7 +65,7 @@ def _kernels(block, x, mods, cache, visible, start, self_mask, dtype, tp=16, sp=
         (mask_prefix.astype(jnp.int8), mask_self.astype(jnp.int8)),
         q_heads=HEADS,
         kv_heads=KV,
-        tiles=TILES,
+        tiles=tiles,
         interpret=True,
     )
     return out, out[:, :t]
@@ -80,12 +84,14 @@ def test_layer_equals_the_mixture_block(causal):
     assert jnp.allclose(got, ref, atol=2e-4, rtol=2e-4), float(jnp.max(jnp.abs(got - ref)))
 
 
-def test_layer_in_bf16_stays_within_bf16_tolerance():
+@pytest.mark.parametrize("one_pass", [False, True])
+def test_layer_in_bf16_stays_within_bf16_tolerance(one_pass):
     b, t, s = 1, 12, 40
     block, x, mods, cache, visible, start = _setup(b, t, s, seed=3)
     self_mask = jnp.ones((b, t, t), bool)
     ref = _reference(block, x, mods, cache, visible, start, self_mask)
-    _, got = _kernels(block, x, mods, cache, visible, start, self_mask, jnp.bfloat16)
+    tiles = dataclasses.replace(TILES, one_pass=one_pass)
+    _, got = _kernels(block, x, mods, cache, visible, start, self_mask, jnp.bfloat16, tiles=tiles)
     err = jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))
     assert err < 2e-2, float(err)
 
