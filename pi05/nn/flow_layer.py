@@ -53,7 +53,7 @@ def _two_pass(x_ref, m_ref, wa_ref, wb_ref, block_k, zero):
     steps = d // block_k
 
     def stats(i, ss):
-        xs = x_ref[0, :, pl.ds(i * block_k, block_k)]
+        xs = x_ref[0, :, pl.ds(i * block_k, block_k)].astype(jnp.float32)
         return ss + jnp.sum(xs * xs, axis=1)
 
     rstd = jax.lax.rsqrt(jax.lax.fori_loop(0, steps, stats, jnp.zeros((tp,), jnp.float32)) / d + EPS)
@@ -63,7 +63,7 @@ def _two_pass(x_ref, m_ref, wa_ref, wb_ref, block_k, zero):
         sl = pl.ds(i * block_k, block_k)
         scale = m_ref[0, 0, sl]
         shift = m_ref[0, 1, sl]
-        h = x_ref[0, :, sl] * rstd[:, None] * (1.0 + scale[None, :]) + shift[None, :]
+        h = x_ref[0, :, sl].astype(jnp.float32) * rstd[:, None] * (1.0 + scale[None, :]) + shift[None, :]
         h = h.astype(wa_ref.dtype)
         a1 = a1 + jnp.dot(h, wa_ref[sl, :], preferred_element_type=jnp.float32)
         a2 = a2 + jnp.dot(h, wb_ref[sl, :], preferred_element_type=jnp.float32)
@@ -89,7 +89,7 @@ def _norm_pair_kernel(
         def body1(i, carry):
             a1, a2, s1, s2, ss = carry
             sl = pl.ds(i * block_k, block_k)
-            xs = x_ref[0, :, sl]
+            xs = x_ref[0, :, sl].astype(jnp.float32)
             ss = ss + jnp.sum(xs * xs, axis=1)
             h = (xs * (1.0 + m_ref[0, 0, sl])[None, :]).astype(wa_ref.dtype)
             sh = jnp.broadcast_to(m_ref[0, 1, sl][None, :], (16, block_k)).astype(wa_ref.dtype)
