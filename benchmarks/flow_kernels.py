@@ -27,9 +27,8 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 
-from pi05.nn import flow_layer
 from pi05.nn.attention import attend
-from pi05.nn.pallas_attention import flow_attention
+from pi05.nn.pallas_attention import KEY_BLOCK, flow_attention
 from pi05.nn.skinny import skinny_partials
 
 try:
@@ -112,16 +111,16 @@ def configs(quick: bool):
 
 
 def attention_configs(quick: bool) -> list[dict]:
-    """(block_q, block_k, warps, stages) of `flow_attention` to time; 400 query rows take blocks of 16."""
-    grid = [(16, 64, 4, 2)] if quick else [(16, 32, 4, 2), (16, 64, 4, 2), (16, 128, 4, 2), (16, 64, 8, 2)]
-    grid += [] if quick else [(16, 64, 4, 3), (32, 64, 8, 2)]
-    return [dict(block_q=a, block_k=b, num_warps=w, num_stages=st) for a, b, w, st in grid]
+    """(block_t, block_k, warps) of the split-KV `flow_attention` to time (50 rows pad to 64)."""
+    grid = [(64, 128, 4)] if quick else [(64, 128, 4), (64, 128, 8), (64, 64, 4), (32, 128, 4), (16, 128, 4)]
+    return [dict(block_t=a, block_k=b, num_warps=w) for a, b, w in grid]
 
 
 def attention_table(layers: int, interpret: bool, measure, quick: bool) -> dict:
     """µs per layer's attention of the flow step (50 queries x 8 heads over one key head's cache,
-    rounded up to 64 keys as the model's Pallas path does), XLA's `attend` against `flow_attention`."""
-    s = -(-(PREFIX + ROWS) // 64) * 64
+    rounded up to `KEY_BLOCK` keys as the model's Pallas path does), XLA's `attend` against
+    `flow_attention`."""
+    s = -(-(PREFIX + ROWS) // KEY_BLOCK) * KEY_BLOCK
     q = jr.normal(jr.key(11), (1, ROWS, HEADS, HEAD_DIM), jnp.bfloat16) * HEAD_DIM**-0.5
     kv = [(jr.normal(jr.key(500 + i), (1, s, 1, HEAD_DIM), jnp.bfloat16),) * 2 for i in range(layers)]
     mask = jnp.broadcast_to(jnp.arange(s) < PREFIX + ROWS, (1, ROWS, s))
@@ -169,7 +168,7 @@ def ada(x, mod):
 def flow_step(mm, x, params, mods, caches, cos, sin, att=attend):
     """One Euler step's 18 expert layers (batch 1, `ROWS` tokens) over per-layer prefix caches;
     `mm` the GEMM, `att` the attention (`attend`'s signature)."""
-    slots = caches[0][0].shape[0]  # the model's flow buffer: prefix + expert keys, rounded up to 64
+    slots = caches[0][0].shape[0]  # the model's flow buffer: prefix + expert keys, rounded up
     mask = jnp.broadcast_to(jnp.arange(slots) < PREFIX + ROWS, (1, ROWS, slots))
     for p, (ma, mf), (ck, cv) in zip(params, mods, caches, strict=True):
         h, g1 = ada(x, ma)
@@ -190,86 +189,11 @@ def flow_step(mm, x, params, mods, caches, cos, sin, att=attend):
     return x
 
 
-# `pi05.nn.flow_layer.Tiles` to time: (block_n, block_k[, split]) per GEMM, (block_t, block_k) attention
-FUSED_TILES = {
-    "default": flow_layer.Tiles(),
-    "att_k128": flow_layer.Tiles(attention=(64, 128, 16, 64)),
-    "att_t32": flow_layer.Tiles(attention=(32, 64, 16, 64)),
-    "att_c8": flow_layer.Tiles(attention=(64, 64, 8, 128)),
-    "qkv32": flow_layer.Tiles(qkv=(32, 128)),
-    "split4": flow_layer.Tiles(o=(32, 128, 4), down=(32, 128, 4)),
-    "wide": flow_layer.Tiles(o=(64, 128, 4), gate_up=(64, 128), down=(64, 128, 4)),
-    "one_pass": flow_layer.Tiles(one_pass=True),
-    "one_pass_qkv32": flow_layer.Tiles(qkv=(32, 128), one_pass=True),
-}
-TP = 64  # the fused layer's rows: 50 tokens padded to a power of two
-
-
-def fused_step(tiles, interpret, x, params, mods, caches, cos, sin):
-    """The flow step's 18 layers as `pi05.nn.flow_layer.expert_layer` (five kernels each), float32
-    residual; the caches' first `PREFIX` slots visible, the step's own keys read from the QKV output."""
-    slots = caches[0][0].shape[0]
-    mp = jnp.broadcast_to(jnp.arange(slots) < PREFIX, (1, TP, slots)).astype(jnp.int8)
-    ms = jnp.broadcast_to(jnp.arange(TP) < ROWS, (1, TP, TP)).astype(jnp.int8)
-    xp = jnp.pad(x.astype(jnp.float32)[None], ((0, 0), (0, TP - ROWS), (0, 0)))
-    rope = (cos[None], sin[None])
-    for p, (ma, mf), (ck, cv) in zip(params, mods, caches, strict=True):
-        xp = flow_layer.expert_layer(
-            xp,
-            p,
-            (ma.reshape(1, 3, WIDTH), mf.reshape(1, 3, WIDTH)),
-            rope,
-            (ck[None], cv[None]),
-            (mp, ms),
-            q_heads=HEADS,
-            kv_heads=1,
-            tiles=tiles,
-            interpret=interpret,
-        )
-    return xp[0, :ROWS].astype(jnp.bfloat16)
-
-
-def fused_table(args, interpret, measure, timeit, step_args) -> dict:
-    """The fused layer's flow step under each of `FUSED_TILES` (wall and device ms), and the device time by
-    kernel for the fastest."""
-    x, params, mods, caches, _, _ = step_args
-    pos = jnp.arange(TP, dtype=jnp.int32)[None, :] + PREFIX
-    cos, sin = (a[0] for a in flow_layer.rope_tables(pos, HEAD_DIM))
-    names = ["default"] if args.quick else list(FUSED_TILES)
-    out: dict = {}
-    for name in names:
-        f = jax.jit(functools.partial(fused_step, FUSED_TILES[name], interpret))
-        try:
-            t0 = time.perf_counter()
-            f = f.lower(x, params, mods, caches, cos, sin).compile()
-            c_s = time.perf_counter() - t0
-            t = timeit(f, x, params, mods, caches, cos, sin)
-            dev = measure(f, x, params, mods, caches, cos, sin) / 1e3
-        except Exception as e:  # a tiling Triton cannot compile: record it, go on
-            out[name] = {"error": str(e).splitlines()[0][:300]}
-            print(f"fused {name}: failed: {out[name]['error']}", flush=True)
-            continue
-        out[name] = {"median_ms": t["median_ms"], "min_ms": t["min_ms"], "device_ms": dev, "compile_s": c_s}
-        print(
-            f"flow step, fused {name}: device {dev:.3f} ms, wall median {t['median_ms']:.3f} ms", flush=True
-        )
-        out[name]["_f"] = f
-    ok = {k: v for k, v in out.items() if "device_ms" in v}
-    if ok and jax.devices()[0].platform == "gpu":
-        best = min(ok, key=lambda k: ok[k]["device_ms"])
-        out["best"] = best
-        out["by_kernel_us"] = device_by_kernel(ok[best]["_f"], (x, params, mods, caches, cos, sin))
-        print(f"fused {best}, device us per step by kernel: {out['by_kernel_us']}", flush=True)
-    for v in ok.values():
-        v.pop("_f")
-    return out
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="CPU smoke: interpreted kernel, 2 layers, one config")
     p.add_argument("--xla-only", action="store_true", help="XLA's GEMMs only (for an XLA_FLAGS variant)")
-    p.add_argument("--step-only", action="store_true", help="skip the GEMM and attention tables")
+    p.add_argument("--step-only", action="store_true", help="only the flow step (no GEMM or attention table)")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--tag", default="")
     args = p.parse_args()
@@ -330,7 +254,12 @@ def main():
         for i in range(layers)
     ]
     caches = [
-        (jr.normal(jr.key(400 + i), (-(-(PREFIX + ROWS) // 64) * 64, 1, HEAD_DIM), jnp.bfloat16),) * 2
+        (
+            jr.normal(
+                jr.key(400 + i), (-(-(PREFIX + ROWS) // KEY_BLOCK) * KEY_BLOCK, 1, HEAD_DIM), jnp.bfloat16
+            ),
+        )
+        * 2
         for i in range(layers)
     ]
     pos = jnp.arange(ROWS, dtype=jnp.float32)[:, None] * 0.01
@@ -381,8 +310,6 @@ def main():
             f"kernel vs XLA: max |diff| {res['step']['max_abs_diff']:.4f} "
             f"of max {res['step']['ref_max_abs']:.2f}"
         )
-    if not args.xla_only:  # the five-kernel layer (`pi05.nn.flow_layer`)
-        res["fused"] = fused_table(args, interpret, measure, timeit, (xs, params, mods, caches, cos, sin))
     w_bytes = sum(k * n * 2 for k, n in SHAPES.values()) * layers
     res["step"]["weight_read_floor_ms"] = w_bytes / (bw * 1e12) * 1e3
     print("saved", common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res))

@@ -1,14 +1,20 @@
-"""Where a flow step's layer time goes: each `pi05.nn.flow_layer` kernel alone, and the model's own step.
+"""Where a flow step's layer time goes: the attention's kernels alone, and the model's own flow step.
 
-    python benchmarks/flow_parts.py                 # on the GPU: kernel variants, then the model's step
-    python benchmarks/flow_parts.py --quick         # CPU smoke run (interpreted, 2 layers, one variant each)
+    python benchmarks/flow_parts.py                 # on the GPU: attention variants, then the model's step
+    python benchmarks/flow_parts.py --quick         # CPU smoke run (interpreted, 2 layers, one variant)
 
-Part 1 times each of the five-kernel layer's kernels over 18 layers' weights (distinct buffers, as the
-layers are) under a few tilings and input dtypes, device time per layer from a trace, against XLA's
-op for the same job. Part 2 builds the full-size π0.5 (random bf16 weights, unstacked) and times one
-flow step of `sample_actions` (XLA's path) by kernel, with each fusion's called computation from the
-optimised HLO, so each kernel of the step can be named.
+Part 1 times a flow step's attention (50 queries x 8 heads over one key head's 1 018 keys) over 18
+layers' caches (distinct buffers, as the layers are), device time per layer by kernel from a trace:
+XLA's `attend` against the split-KV `pi05.nn.pallas_attention.flow_attention` in a few tilings. Part 2
+builds the full-size π0.5 (random bf16 weights, unstacked) and times one flow step of `sample_actions`
+by kernel, for each `--attn`, with each fusion's called computation from the optimised HLO (so every
+kernel of the step can be named) and the HLO itself in $OUT when set.
 Writes benchmarks/results/flow_parts_<platform><tag>.json.
+
+Session 25 (H200, `flow_parts_gpu_s25c.json`) also timed a five-kernel Pallas expert layer (norm-fused
+QKV with RoPE, this attention, split-K O and down projections with atomic residual adds, norm-fused
+gate/up with GeGLU): every GEMM kernel was 2-3x slower than XLA's fusions, so it was removed (git
+history: `pi05/nn/flow_layer.py` at 47d8c0d).
 """
 
 from __future__ import annotations
@@ -23,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 
-from pi05.nn import flow_layer
 from pi05.nn.attention import attend
+from pi05.nn.pallas_attention import KEY_BLOCK, flow_attention
 
 try:
     from benchmarks import common
@@ -33,112 +39,50 @@ except ImportError:  # run as a script
     import common  # type: ignore[no-redef]
     import flow_kernels as fk  # type: ignore[no-redef]
 
-WIDTH, MLP, HEADS, HD, TP, SLOTS = 1024, 4096, 8, 256, 64, 1024
+HEADS, HD, ROWS, PREFIX = 8, 256, 50, 968
 
 
-def _chain(fn):
-    return jax.jit(lambda xs, ws: [fn(x, w) for x, w in zip(xs, ws, strict=True)])
+def attention(layers: int, interpret: bool, measure, quick: bool) -> dict:
+    """µs per layer of each attention variant, timed as one 18-layer chain, by kernel."""
+    s = -(-(PREFIX + ROWS) // KEY_BLOCK) * KEY_BLOCK
+    q = jr.normal(jr.key(1), (1, ROWS, HEADS, HD), jnp.bfloat16) * HD**-0.5
+    kv = [jr.normal(jr.key(10 + i), (1, s, 1, HD), jnp.bfloat16) for i in range(layers)]
+    mask = jnp.broadcast_to(jnp.arange(s) < PREFIX + ROWS, (1, ROWS, s))
 
-
-def parts(layers: int, interpret: bool, measure, quick: bool) -> dict:
-    """µs per layer of each kernel variant (a list of (name, fn, args) timed as one 18-layer chain)."""
-    k = jr.split(jr.key(0), 8)
-    x32 = [jr.normal(jr.fold_in(k[0], i), (1, TP, WIDTH)) for i in range(layers)]
-    x16 = [a.astype(jnp.bfloat16) for a in x32]
-    mod = jr.normal(k[1], (1, 3, WIDTH)) * 0.1
-    wq = [
-        jr.normal(jr.fold_in(k[2], i), (WIDTH, (HEADS + 2) * HD), jnp.bfloat16) * 0.03 for i in range(layers)
-    ]
-    wg = [jr.normal(jr.fold_in(k[3], i), (WIDTH, 2 * MLP), jnp.bfloat16) * 0.03 for i in range(layers)]
-    wd = [jr.normal(jr.fold_in(k[4], i), (MLP, WIDTH), jnp.bfloat16) * 0.02 for i in range(layers)]
-    h = jr.normal(k[5], (1, TP, MLP), jnp.bfloat16)
-    pos = jnp.arange(TP, dtype=jnp.int32)[None, :] + 968
-    cos, sin = flow_layer.rope_tables(pos, HD)
-    qkv = [jr.normal(jr.fold_in(k[6], i), (1, HEADS + 2, TP, HD), jnp.bfloat16) for i in range(layers)]
-    cache = [jr.normal(jr.fold_in(k[7], i), (1, SLOTS, 1, HD), jnp.bfloat16) for i in range(layers)]
-    mp = jnp.broadcast_to(jnp.arange(SLOTS) < 968, (1, TP, SLOTS)).astype(jnp.int8)
-    ms = jnp.broadcast_to(jnp.arange(TP) < 50, (1, TP, TP)).astype(jnp.int8)
-    kw = dict(interpret=interpret)
-
-    def rope(bn, bk, one_pass=False):
-        return lambda x, w: flow_layer.norm_pair_matmul(
-            x, mod, w, "rope", groups=HEADS + 2, q_heads=HEADS, rope_heads=HEADS + 1, cos=cos, sin=sin,
-            block_n=bn, block_k=bk, one_pass=one_pass, **kw,
-        )  # fmt: skip
-
-    def geglu(bn, bk, one_pass=False):
-        return lambda x, w: flow_layer.norm_pair_matmul(
-            x, mod, w, "geglu", block_n=bn, block_k=bk, one_pass=one_pass, **kw
-        )
-
-    def resid(bn, bk, split):
-        return lambda x, w: flow_layer.matmul_residual(
-            x, h, w, mod, block_n=bn, block_k=bk, split=split, **kw
-        )
-
-    def att(bt, bkk, ct, ch):
-        return lambda q, c: flow_layer.flow_attend(
-            q, c, c, mp, ms, q_heads=HEADS, block_t=bt, block_k=bkk, combine_t=ct, combine_h=ch, **kw
-        )
-
-    def xla_att(q, c):
-        qq = q[:, :HEADS].transpose(0, 2, 1, 3)  # [b, tp, n, h]
-        kk = jnp.concatenate([c, q[:, HEADS : HEADS + 1].transpose(0, 2, 1, 3)], axis=1)
-        vv = jnp.concatenate([c, q[:, HEADS + 1 :].transpose(0, 2, 1, 3)], axis=1)
-        mask = jnp.concatenate([mp, ms], axis=-1) != 0
-        return attend(qq, kk, vv, mask)
-
-    def xla_norm_mm(x, w):
-        xf = x.astype(jnp.float32)
-        y = (
-            xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + 1e-6) * (1 + mod[:, 0:1])
-            + mod[:, 1:2]
-        )
-        return jnp.einsum("btd,de->bte", y.astype(jnp.bfloat16), w)
+    def split(**kw):
+        return lambda q, c: flow_attention(q, c, c, mask, interpret=interpret, **kw)
 
     variants = [
-        ("qkv", "xla norm+GEMM", xla_norm_mm, x16, wq),
-        ("qkv", "f32 x, two-pass, bn16 bk128", rope(16, 128), x32, wq),
-        ("qkv", "bf16 x, two-pass, bn16 bk128", rope(16, 128), x16, wq),
-        ("qkv", "f32 x, one-pass, bn16 bk128", rope(16, 128, True), x32, wq),
-        ("qkv", "f32 x, two-pass, bn32 bk64", rope(32, 64), x32, wq),
-        ("qkv", "bf16 x, two-pass, bn64 bk128", rope(64, 128), x16, wq),
-        ("gate_up", "xla norm+GEMM", xla_norm_mm, x16, wg),
-        ("gate_up", "f32 x, two-pass, bn32 bk128", geglu(32, 128), x32, wg),
-        ("gate_up", "bf16 x, two-pass, bn32 bk128", geglu(32, 128), x16, wg),
-        ("gate_up", "bf16 x, two-pass, bn64 bk64", geglu(64, 64), x16, wg),
-        ("down", "split 2, bn32", resid(32, 128, 2), x32, wd),
-        ("down", "split 4, bn32", resid(32, 128, 4), x32, wd),
-        ("down", "split 8, bn64", resid(64, 128, 8), x32, wd),
-        ("attention", "xla attend", xla_att, qkv, cache),
-        ("attention", "64 rows, 64 keys", att(64, 64, 16, 64), qkv, cache),
-        ("attention", "64 rows, 128 keys", att(64, 128, 16, 64), qkv, cache),
-        ("attention", "64 rows, 256 keys", att(64, 256, 16, 64), qkv, cache),
-        ("attention", "16 rows, 128 keys", att(16, 128, 16, 64), qkv, cache),
-        ("attention", "64 rows, 128 keys, merge 64x32", att(64, 128, 64, 32), qkv, cache),
+        ("xla attend", lambda q, c: attend(q, c, c, mask)),
+        ("64 rows, 128 keys", split()),
+        ("64 rows, 128 keys, 8 warps", split(num_warps=8)),
+        ("64 rows, 128 keys, merge 64x32", split(merge_t=64, merge_h=32)),
+        ("64 rows, 128 keys, merge 16x128", split(merge_h=128)),
+        ("64 rows, 64 keys", split(block_k=64)),
+        ("32 rows, 128 keys", split(block_t=32)),
     ]
     if quick:
-        seen, keep = set(), []
-        for v in variants:
-            if v[0] not in seen and v[1].startswith(("f32", "split", "64 rows")):
-                seen.add(v[0])
-                keep.append(v)
-        variants = keep
+        variants = variants[:2]
+    want = jax.jit(variants[0][1])(q, kv[0]).astype(jnp.float32)
     out: dict = {}
-    for part, name, fn, a, b in variants:
-        f = _chain(fn)
+    for name, fn in variants:
+        f = jax.jit(lambda q, kv, fn=fn: [fn(q, c) for c in kv])
         try:
-            by = measure(f, a, b)
+            by = measure(f, q, kv)
+            err = float(jnp.abs(f(q, kv)[0].astype(jnp.float32) - want).max())
         except Exception as e:  # a tiling Triton cannot compile: record it, go on
-            out.setdefault(part, {})[name] = {"error": str(e).splitlines()[0][:300]}
-            print(f"{part:9s} {name:36s} failed: {out[part][name]['error']}", flush=True)
+            out[name] = {"error": str(e).splitlines()[0][:300]}
+            print(f"attention {name:34s} failed: {out[name]['error']}", flush=True)
             continue
         total = sum(by.values()) / layers
-        out.setdefault(part, {})[name] = {
+        out[name] = {
             "us_per_layer": total,
+            "max_abs_diff": err,
             "by_kernel_us": {n: v / layers for n, v in by.items()},
         }
-        print(f"{part:9s} {name:36s} {total:7.2f} us/layer  {list(by)[:3]}", flush=True)
+        print(
+            f"attention {name:34s} {total:7.2f} us/layer (max |diff| {err:.4f})  {list(by)[:3]}", flush=True
+        )
     return out
 
 
@@ -155,7 +99,7 @@ def _ops_of(hlo: str, kernel: str) -> str:
     return m.group(1) + ": " + ",".join(dict.fromkeys(o for o in ops if o not in ("parameter", "constant")))
 
 
-def model_step(iters: int, config: str = "pi05") -> dict:
+def model_step(iters: int, attn: str = "xla", config: str = "pi05") -> dict:
     """One flow step of the full-size π0.5's `sample_actions` (XLA), device time by kernel and the HLO."""
     import pi05
     from pi05.vla import flow_field, flow_modulations, prefill
@@ -166,7 +110,7 @@ def model_step(iters: int, config: str = "pi05") -> dict:
         import inference as binf  # type: ignore[no-redef]
     from recipes import zoo
 
-    cfg = dataclasses.replace(zoo.config(config), dtype="bfloat16", unroll=True)
+    cfg = dataclasses.replace(zoo.config(config), dtype="bfloat16", attn_impl=attn, unroll=True)
     model = pi05.unstack_layers(binf.random_model(cfg, jnp.bfloat16))
     obs = binf.observation(cfg, 1, 200)
     prefix, _, cache = jax.jit(prefill)(model, obs)
@@ -177,7 +121,7 @@ def model_step(iters: int, config: str = "pi05") -> dict:
     compiled = step.lower(x, mods, buf).compile()
     hlo = compiled.as_text()
     if os.environ.get("OUT"):  # the device call's folder that comes back: the HLO, to read offline
-        Path(os.environ["OUT"], "flow_step_hlo.txt").write_text(hlo)
+        Path(os.environ["OUT"], f"flow_step_hlo_{attn}.txt").write_text(hlo)
     by = fk.device_by_kernel(compiled, (x, mods, buf))
     kinds = {name: _ops_of(hlo, name) for name in by}
     t = common.timeit(compiled, x, mods, buf, iters=iters)
@@ -198,10 +142,9 @@ def model_step(iters: int, config: str = "pi05") -> dict:
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument(
-        "--quick", action="store_true", help="CPU smoke: interpreted, 2 layers, a variant per part"
-    )
-    p.add_argument("--skip-model", action="store_true", help="only the kernel variants")
+    p.add_argument("--quick", action="store_true", help="CPU smoke: interpreted, 2 layers, one variant")
+    p.add_argument("--attns", default="xla,pallas", help="the model step's attention implementations")
+    p.add_argument("--skip-model", action="store_true", help="only the attention variants")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--tag", default="")
     args = p.parse_args()
@@ -213,11 +156,11 @@ def main():
             return fk.device_by_kernel(fn, a)
         return {"wall": common.timeit(fn, *a, iters=2, warmup=1)["min_ms"] * 1e3}
 
-    res = {"layers": layers, "parts": parts(layers, not on_gpu, measure, args.quick)}
+    res = {"layers": layers, "attention": attention(layers, not on_gpu, measure, args.quick)}
     name = f"flow_parts_{jax.devices()[0].platform}{args.tag}"
     common.save(name, res)
     if on_gpu and not args.skip_model:
-        res["model_step"] = model_step(args.iters)
+        res["model_step"] = {a: model_step(args.iters, a) for a in args.attns.split(",")}
     print("saved", common.save(name, res))
 
 

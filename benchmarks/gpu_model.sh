@@ -9,14 +9,13 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Next call (session 25, second): the five-kernel
-# expert layer (`pi05.nn.flow_layer`, `flow_impl="fused"`) in the flow step and in `sample_actions`:
-#   (session 25, first call: flow_kernels_gpu_s25, inference_gpu_s25{,_pallas}, H200: the split-K GEMMs,
-#   the one-kernel attention (slower than XLA's: 24.7 against 19.7 us a layer); session 24:
-#   flow_kernels_gpu_s24b, profile_gpu_s24*, inference_gpu_s24{d,e}_*. Retag the steps before a call.)
-#   1. flow_kernels_gpu_s25b: one 18-layer flow step, XLA against the fused layer in its tilings (~90 s)
-#   2. inference_gpu_s25b_fused: sample_actions b1 with flow_impl="fused" at step 1's best tiling (~200 s)
-#   3. inference_gpu_s25b: the same with XLA's flow steps, same card                            (~200 s)
+# Steps (results in benchmarks/results/<name>.json). Next call (session 25, fourth): the split-KV Pallas
+# attention (`attn_impl="pallas"`, flow steps and decoding) in `sample_actions`, against XLA's, same card:
+#   (session 25: flow_kernels_gpu_s25{,b}, inference_gpu_s25{,_pallas,b,b_fused}, flow_parts_gpu_s25c, H200;
+#   session 24: flow_kernels_gpu_s24b, profile_gpu_s24*, inference_gpu_s24{d,e}_*. Retag before a call.)
+#   1. inference_gpu_s25d_pallas: sample_actions b1 with attn_impl="pallas"                       (~140 s)
+#   2. inference_gpu_s25d: the same with XLA's attention                                          (~150 s)
+#   3. flow_parts_gpu_s25d: the flow step's attention, XLA against the kernel's tilings            (~30 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -40,11 +39,8 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step flow_kernels_gpu_s25b 80 python benchmarks/flow_kernels.py --step-only --tag _s25b
-best=$(python -c "import json; print(json.load(open('benchmarks/results/flow_kernels_gpu_s25b.json'))['fused']['best'])" \
-  2>/dev/null || echo default)
-echo "fused tiling: $best"
-step inference_gpu_s25b_fused 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer --flow fused \
-  --flow-tiles "$best" --tag _s25b_fused
-step inference_gpu_s25b 200 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25b
+step inference_gpu_s25d_pallas 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer \
+  --attn pallas --tag _s25d_pallas
+step inference_gpu_s25d 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25d
+step flow_parts_gpu_s25d 30 python benchmarks/flow_parts.py --skip-model --tag _s25d
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

@@ -86,12 +86,6 @@ def main():
     p.add_argument("--config", default="pi05")
     p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn", "pallas"])
-    p.add_argument(
-        "--flow",
-        default="xla",
-        choices=["xla", "fused"],
-        help="flow steps' expert layers (VLAConfig.flow_impl)",
-    )
     p.add_argument("--batches", default="1,8")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--image-size", type=int, default=None)
@@ -101,11 +95,6 @@ def main():
         "--conv-stem",
         action="store_true",
         help="SigLIP's patch embedding as the convolution (before session 24)",
-    )
-    p.add_argument(
-        "--flow-tiles",
-        default=None,
-        help="with --flow fused: a tiling named in benchmarks/flow_kernels.py's FUSED_TILES",
     )
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
     p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
@@ -120,18 +109,8 @@ def main():
 
     if args.conv_stem:
         common.use_conv_stem()
-    if args.flow_tiles:
-        from pi05 import fused_flow
-
-        try:
-            from benchmarks.flow_kernels import FUSED_TILES
-        except ImportError:  # run as a script
-            from flow_kernels import FUSED_TILES  # type: ignore[no-redef]
-        fused_flow.TILES = FUSED_TILES[args.flow_tiles]
     cfg = zoo.config(args.config)
-    cfg = dataclasses.replace(
-        cfg, dtype=args.dtype, attn_impl=args.attn, flow_impl=args.flow, unroll=args.unroll
-    )
+    cfg = dataclasses.replace(cfg, dtype=args.dtype, attn_impl=args.attn, unroll=args.unroll)
     if args.image_size:
         cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, image_size=args.image_size))
     if cfg.max_token_len < 200 + args.subtask_tokens and args.config == "pi05":
@@ -140,8 +119,7 @@ def main():
     unstack = (args.unroll and not args.stacked) or args.unstack
     print(
         f"device {common.device_name()}  config {cfg.name}  dtype {args.dtype}  "
-        f"attn {args.attn}  flow {args.flow}  unroll {args.unroll}  "
-        f"layers {'unstacked' if unstack else 'stacked'}",
+        f"attn {args.attn}  unroll {args.unroll}  layers {'unstacked' if unstack else 'stacked'}",
         flush=True,
     )
     ceil = common.ceilings() if jax.devices()[0].platform == "gpu" else common.ceilings(n=1024, copy_gb=0.25)
@@ -164,17 +142,7 @@ def main():
         )
     )
     pre = jax.jit(lambda m, o: prefill(m, o)[2])
-    rows, results = (
-        [],
-        {
-            "config": cfg.name,
-            "dtype": args.dtype,
-            "attn": args.attn,
-            "flow": args.flow,
-            "flow_tiles": args.flow_tiles,
-            "ceilings": ceil,
-        },
-    )
+    rows, results = [], {"config": cfg.name, "dtype": args.dtype, "attn": args.attn, "ceilings": ceil}
     results["layers"] = "unstacked" if unstack else "stacked"
     results["unroll"] = args.unroll
     for b in [int(x) for x in args.batches.split(",")]:

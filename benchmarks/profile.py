@@ -254,12 +254,6 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--config", default="pi05")
     p.add_argument("--attn", default="xla", choices=["xla", "cudnn", "pallas"])
-    p.add_argument(
-        "--flow",
-        default="xla",
-        choices=["xla", "fused"],
-        help="flow steps' expert layers (VLAConfig.flow_impl)",
-    )
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--calls", type=int, default=5)
     p.add_argument("--subtask-tokens", type=int, default=12)
@@ -283,9 +277,7 @@ def main():
     if set(layouts) - {"stacked", "unstacked"}:
         raise ValueError(f"--layers: expected a comma list of stacked / unstacked, got {args.layers!r}")
     cfg = zoo.config(args.config)
-    cfg = dataclasses.replace(
-        cfg, dtype="bfloat16", attn_impl=args.attn, flow_impl=args.flow, unroll=not args.no_unroll
-    )
+    cfg = dataclasses.replace(cfg, dtype="bfloat16", attn_impl=args.attn, unroll=not args.no_unroll)
     if args.image_size:
         cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, image_size=args.image_size))
     if args.config == "pi05":

@@ -39,6 +39,7 @@ from pi05.expert import ActionHead, HeadConfig, Suffix
 from pi05.gemma import GemmaConfig, Mixture, Remat, StreamModulation
 from pi05.nn import KVCache, make_attn_mask
 from pi05.nn.attention import AttentionImpl
+from pi05.nn.pallas_attention import KEY_BLOCK
 from pi05.siglip import Siglip, SiglipConfig
 from pi05.token_loss import token_ce
 from pi05.unstack import is_unstacked, stack_layers, unstack_layers  # noqa: F401  (pi05.vla.unstack_layers)
@@ -66,9 +67,6 @@ class VLAConfig:
     dtype: Literal["float32", "bfloat16"] = "float32"
     remat: Remat = "none"
     attn_impl: AttentionImpl = "xla"
-    # "fused": the flow steps' expert layers as five Pallas kernels each (`pi05.fused_flow`; an unstacked
-    # model, head dim >= 32); "xla": XLA's kernels.
-    flow_impl: Literal["xla", "fused"] = "xla"
     unroll: bool = False  # unroll layers and flow steps (inference on a GPU: no loop overhead per layer)
 
     def __post_init__(self):
@@ -128,7 +126,6 @@ _RUNTIME_FIELDS = {
     "dtype",
     "remat",
     "attn_impl",
-    "flow_impl",
     "unroll",
 }
 
@@ -141,8 +138,8 @@ def _with_static(module, **values):
 def with_config(model: VLA, **changes) -> VLA:
     """The same weights under a config that differs in fields that change no parameter shape.
 
-    Allowed: name, flow_loss_weight, knowledge_insulation, dtype, remat, attn_impl, flow_impl, unroll (e.g.
-    switch a loaded model to bfloat16 compute, or to the cuDNN attention kernel).
+    Allowed: name, flow_loss_weight, knowledge_insulation, dtype, remat, attn_impl, unroll (e.g. switch a
+    loaded model to bfloat16 compute, or to the cuDNN attention kernel).
     """
     bad = set(changes) - _RUNTIME_FIELDS
     if bad:
@@ -492,18 +489,14 @@ def flow_field(
     of concatenating a copy of the layer's whole cache per layer and step. The slots are rewritten before
     they are read, so the values are the same.
     """
-    cfg = model.config
-    if cfg.flow_impl == "fused":
-        from pi05.fused_flow import fused_velocity
-
-        return fused_velocity(model, obs, cache, visible, start), None
     if not cache.per_layer:
         return cached_velocity(model, obs, cache, visible, start), None
+    cfg = model.config
     t = cfg.head.suffix_len(cfg.action_horizon)  # type: ignore[union-attr]
     p = cache.capacity
-    # The Pallas attention reads keys in blocks of 64: a buffer rounded up to them (the extra slots masked)
-    # spares it a padded copy of every layer's keys and values per step.
-    cap = p + t if cfg.attn_impl != "pallas" else -(-(p + t) // 64) * 64
+    # The Pallas attention reads keys in blocks of `KEY_BLOCK`: a buffer rounded up to them (the extra
+    # slots masked) spares it a padded copy of every layer's keys and values per step.
+    cap = p + t if cfg.attn_impl != "pallas" else -(-(p + t) // KEY_BLOCK) * KEY_BLOCK
     buffer = cache.with_capacity(cap)
     b = obs.batch_size
 

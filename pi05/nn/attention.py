@@ -23,9 +23,11 @@ from jaxtyping import Array, Bool, Float, Int
 
 BIG_NEG = -2.3819763e38
 
-# "xla": einsums and a softmax; "cudnn": cuDNN's fused attention; "pallas": one Pallas (Triton) kernel
-# (`pi05.nn.pallas_attention`; interpreted off a GPU, for tests). A row with no visible key gives the mean
-# of the values under "xla" and zeros under "pallas": only padding queries have such rows.
+# "xla": einsums and a softmax; "cudnn": cuDNN's fused attention; "pallas": for up to `MAX_QUERIES` queries
+# (flow steps, decoding) split-KV Pallas (Triton) kernels (`pi05.nn.pallas_attention`; interpreted off a
+# GPU, for tests), XLA's einsums for longer ones (the prefix). A row with no visible key gives the mean of
+# the values under "xla" and zeros under "pallas": only padding queries have such rows.
+MAX_QUERIES = 64
 AttentionImpl = Literal["xla", "cudnn", "pallas"]
 
 
@@ -101,12 +103,10 @@ def attend(
     kh = k.shape[2]
     if mask.shape != (b, t, k.shape[1]):
         raise ValueError(f"attention mask: expected shape {(b, t, k.shape[1])}, got {mask.shape}")
-    if impl == "pallas":
+    if impl == "pallas" and t <= MAX_QUERIES:  # a flow step's or a decoded token's few queries
         from pi05.nn.pallas_attention import flow_attention
 
-        on_gpu = jax.devices()[0].platform == "gpu"
-        bq, bk = (16, 16) if h < 64 else (32, 64)
-        return flow_attention(q, k, v, mask, block_q=bq, block_k=bk, interpret=not on_gpu)
+        return flow_attention(q, k, v, mask, interpret=jax.devices()[0].platform != "gpu")
     if impl == "cudnn":
         # cuDNN flash attention: fp16/bf16 only; the query scale is already applied.
         return jax.nn.dot_product_attention(

@@ -1,16 +1,21 @@
-"""One-kernel masked attention for few queries over a long cache (a flow step's expert tokens).
+"""Masked attention for few queries over a long cache (a flow step's 50 expert tokens): split-KV Pallas.
 
-XLA runs a flow step's attention as ~5 kernels per layer: the two GEMMs (q·kᵀ and p·v), the mask and
-softmax fusions, and padding. At batch 1 each is a few µs of launch for tiny work, and there are 180
-layer-steps per `sample_actions`. This Pallas (Triton) kernel does it in one: an online softmax over
-key blocks (flash attention) with the boolean mask applied in the loop.
+XLA runs a flow step's attention at batch 1 as ~8 kernels per layer (the two GEMMs, the masked softmax,
+the queries' and outputs' transposes): ~21 µs a layer on an H200, for ~1 MB of keys and values. One
+kernel that loops over the ~1 000 keys per block of query rows is no better (~25 µs): each program's
+loads are serial. Here the keys are split instead (flash decoding): one program per query head, block
+of query rows and block of `block_k` keys computes that block's softmax numerator, row max and row sum
+with no loop, and a second kernel merges the key blocks' partial softmaxes (~13 µs a layer for both,
+`benchmarks/flow_parts.py`).
 
-Grouped-query attention: the `g = n / k` query heads of one key head share its keys, so their rows are
-stacked, `(t · g)` rows per key head, and each kernel program takes a block of those rows. Where
-`block_k` does not divide the keys, they are padded to a multiple of it and masked there.
+Grouped-query attention: query head `n` reads key head `n // (heads / key heads)`. Queries are padded to
+a multiple of `block_t` rows and keys to a multiple of `block_k` (the flow buffer is allocated rounded
+up, `KEY_BLOCK`, so the keys are not copied); padded keys are masked, padded rows dropped.
 
 `flow_attention(q, k, v, mask)` takes the layout of `pi05.nn.attention.attend` (pre-scaled queries) and
-returns its values up to float rounding; `interpret=True` runs Pallas's interpreter (the tests, on a CPU).
+returns its values up to float rounding; a row that sees no key returns zeros (`attend` returns the mean
+of the values there; only padding queries have such rows). `interpret=True` runs Pallas's interpreter
+(the tests, on a CPU).
 """
 
 from __future__ import annotations
@@ -24,54 +29,63 @@ from jax.experimental.pallas import triton as pltriton
 from jaxtyping import Array, Bool, Float
 
 _NEG = -1e30
+KEY_BLOCK = 128  # keys per program (the default `block_k`); the flow buffer is rounded up to it
 
 
-def _kernel(q_ref, k_ref, v_ref, m_ref, o_ref, *, block_k: int):
-    q = q_ref[0]  # [rows, h]
-    rows, h = q.shape
-    steps = k_ref.shape[1] // block_k
+def _params(interpret: bool, warps: int, stages: int):
+    return None if interpret else pltriton.CompilerParams(num_warps=warps, num_stages=stages)
+
+
+def _part_kernel(q_ref, k_ref, v_ref, m_ref, acc_ref, max_ref, sum_ref):
+    q = q_ref[0, 0]  # [bt, h]
+    keep = m_ref[0]  # [bt, bk]
+    logits = jnp.dot(q, k_ref[0].T, preferred_element_type=jnp.float32)
+    logits = jnp.where(keep != 0, logits, _NEG)
+    row_max = logits.max(axis=1)
+    p = jnp.where(keep != 0, jnp.exp(logits - row_max[:, None]), 0.0)
+    acc_ref[0, 0, 0] = jnp.dot(p.astype(v_ref.dtype), v_ref[0], preferred_element_type=jnp.float32)
+    max_ref[0, 0, 0] = row_max
+    sum_ref[0, 0, 0] = p.sum(axis=1)
+
+
+def _merge_kernel(acc_ref, max_ref, sum_ref, o_ref):
+    splits, bt, h = acc_ref.shape[2], acc_ref.shape[3], acc_ref.shape[4]
+    top = jax.lax.fori_loop(
+        0, splits, lambda i, m: jnp.maximum(m, max_ref[0, 0, i]), jnp.full((bt,), _NEG, jnp.float32)
+    )
 
     def body(i, carry):
-        acc, run_max, run_sum = carry
-        ks = k_ref[0, pl.ds(i * block_k, block_k), :]
-        vs = v_ref[0, pl.ds(i * block_k, block_k), :]
-        keep = m_ref[0, :, pl.ds(i * block_k, block_k)]
-        logits = jnp.dot(q, ks.T, preferred_element_type=jnp.float32)
-        logits = jnp.where(keep != 0, logits, _NEG)
-        new_max = jnp.maximum(run_max, logits.max(axis=1))
-        scale = jnp.exp(run_max - new_max)
-        p = jnp.exp(logits - new_max[:, None])
-        p = jnp.where(keep != 0, p, 0.0)
-        run_sum = run_sum * scale + p.sum(axis=1)
-        acc = acc * scale[:, None] + jnp.dot(p.astype(vs.dtype), vs, preferred_element_type=jnp.float32)
-        return acc, new_max, run_sum
+        acc, total = carry
+        w = jnp.exp(max_ref[0, 0, i] - top)
+        return acc + acc_ref[0, 0, i] * w[:, None], total + sum_ref[0, 0, i] * w
 
-    init = (
-        jnp.zeros((rows, h), jnp.float32),
-        jnp.full((rows,), _NEG, jnp.float32),
-        jnp.zeros((rows,), jnp.float32),
-    )
-    acc, _, run_sum = jax.lax.fori_loop(0, steps, body, init)
-    o_ref[0] = (acc / jnp.maximum(run_sum, 1e-30)[:, None]).astype(o_ref.dtype)
+    init = (jnp.zeros((bt, h), jnp.float32), jnp.zeros((bt,), jnp.float32))
+    acc, total = jax.lax.fori_loop(0, splits, body, init)
+    o_ref[0] = (acc / jnp.maximum(total, 1e-30)[:, None]).astype(o_ref.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("block_q", "block_k", "num_warps", "num_stages", "interpret"))
+@functools.partial(
+    jax.jit,
+    static_argnames=("block_t", "block_k", "merge_t", "merge_h", "num_warps", "num_stages", "interpret"),
+)
 def flow_attention(
     q: Float[Array, "b t n h"],
     k: Float[Array, "b s kh h"],
     v: Float[Array, "b s kh h"],
     mask: Bool[Array, "b t sm"],
     *,
-    block_q: int = 32,
-    block_k: int = 64,
+    block_t: int = 64,
+    block_k: int = KEY_BLOCK,
+    merge_t: int = 16,
+    merge_h: int = 64,
     num_warps: int = 4,
     num_stages: int = 2,
     interpret: bool = False,
 ) -> Float[Array, "b t n h"]:
-    """Softmax attention of pre-scaled queries over keys under a boolean mask, in one kernel.
+    """Softmax attention of pre-scaled queries over keys under a boolean mask: key blocks, then a merge.
 
-    A row whose mask is all false returns zeros (XLA's `attend` returns the mean of the values there).
-    Only padding queries have such rows, and no valid token reads their outputs."""
+    `block_t` query rows and `block_k` keys per program (powers of two, >= 16); the merge takes
+    `merge_t` rows and `merge_h` of the head dim per program."""
     b, t, n, h = q.shape
     s, kh = k.shape[1], k.shape[2]
     if k.shape != (b, s, kh, h) or v.shape != k.shape:
@@ -80,45 +94,56 @@ def flow_attention(
         raise ValueError(f"flow_attention: query heads ({n}) must be a multiple of key heads ({kh})")
     if mask.shape != (b, t, s):
         raise ValueError(f"flow_attention: mask expected shape {(b, t, s)}, got {mask.shape}")
-    g = n // kh
-    rows = t * g
-    # A query block that divides the rows where one does (no padded copy of the queries): 400 rows of
-    # the flow step take blocks of 16.
-    while block_q > 16 and rows % block_q:
-        block_q //= 2
-    rp = pl.cdiv(rows, block_q) * block_q
+    rep = n // kh
+    bt = min(block_t, max(16, pl.next_power_of_2(t)))
+    tp = pl.cdiv(t, bt) * bt
     sp = pl.cdiv(s, block_k) * block_k
-    # [b, t, kh, g, h] -> [b·kh, t·g, h]: a key head's query rows together, t-major (with one key head,
-    # as π0.5's, these reshapes are free); pads only where the blocks do not divide the lengths.
-    qr = q.reshape(b, t, kh, g, h).transpose(0, 2, 1, 3, 4).reshape(b * kh, rows, h)
-    kr = k.transpose(0, 2, 1, 3).reshape(b * kh, s, h)
-    vr = v.transpose(0, 2, 1, 3).reshape(b * kh, s, h)
-    if rp != rows:
-        qr = jnp.pad(qr, ((0, 0), (0, rp - rows), (0, 0)))
-    if sp != s:
-        kr = jnp.pad(kr, ((0, 0), (0, sp - s), (0, 0)))
-        vr = jnp.pad(vr, ((0, 0), (0, sp - s), (0, 0)))
-    # The mask per row (each query's g heads share it), int8, padded rows and keys masked out. It is the
-    # same for every layer of a call, so XLA computes it once.
-    mr = jnp.repeat(mask.astype(jnp.int8), g, axis=1)  # [b, t·g, s]
-    if rp != rows or sp != s:
-        mr = jnp.pad(mr, ((0, 0), (0, rp - rows), (0, sp - s)))
-    mr = jnp.broadcast_to(mr[:, None], (b, kh, rp, sp)).reshape(b * kh, rp, sp)
-    out = pl.pallas_call(
-        functools.partial(_kernel, block_k=block_k),
-        grid=(b * kh, rp // block_q),
+    mt = min(merge_t, bt)
+    mh = min(merge_h, h)
+    if h % mh:
+        raise ValueError(f"flow_attention: head dim {h} expected a multiple of merge_h={mh}")
+    # [b, n, tp, h] queries (XLA fuses this transpose into the op that makes them); keys [b, sp, kh·h].
+    qr = jnp.pad(q.transpose(0, 2, 1, 3), ((0, 0), (0, 0), (0, tp - t), (0, 0)))
+    pad = ((0, 0), (0, sp - s), (0, 0), (0, 0))
+    kr = (jnp.pad(k, pad) if sp != s else k).reshape(b, sp, kh * h)
+    vr = (jnp.pad(v, pad) if sp != s else v).reshape(b, sp, kh * h)
+    mr = jnp.pad(mask.astype(jnp.int8), ((0, 0), (0, tp - t), (0, sp - s)))  # the same for every layer
+    splits = sp // block_k
+    part = jax.ShapeDtypeStruct
+    acc, top, total = pl.pallas_call(
+        _part_kernel,
+        grid=(b, n, tp // bt, splits),
         in_specs=[
-            pl.BlockSpec((1, block_q, h), lambda i, j: (i, j, 0)),
-            pl.BlockSpec((1, sp, h), lambda i, j: (i, 0, 0)),
-            pl.BlockSpec((1, sp, h), lambda i, j: (i, 0, 0)),
-            pl.BlockSpec((1, block_q, sp), lambda i, j: (i, j, 0)),
+            pl.BlockSpec((1, 1, bt, h), lambda i, j, r, c: (i, j, r, 0)),
+            pl.BlockSpec((1, block_k, h), lambda i, j, r, c: (i, c, j // rep)),
+            pl.BlockSpec((1, block_k, h), lambda i, j, r, c: (i, c, j // rep)),
+            pl.BlockSpec((1, bt, block_k), lambda i, j, r, c: (i, r, c)),
         ],
-        out_specs=pl.BlockSpec((1, block_q, h), lambda i, j: (i, j, 0)),
-        out_shape=jax.ShapeDtypeStruct((b * kh, rp, h), q.dtype),
+        out_specs=[
+            pl.BlockSpec((1, 1, 1, bt, h), lambda i, j, r, c: (i, j, c, r, 0)),
+            pl.BlockSpec((1, 1, 1, bt), lambda i, j, r, c: (i, j, c, r)),
+            pl.BlockSpec((1, 1, 1, bt), lambda i, j, r, c: (i, j, c, r)),
+        ],
+        out_shape=[
+            part((b, n, splits, tp, h), jnp.float32),
+            part((b, n, splits, tp), jnp.float32),
+            part((b, n, splits, tp), jnp.float32),
+        ],
         interpret=interpret,
-        compiler_params=(
-            None if interpret else pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages)
-        ),
+        compiler_params=_params(interpret, num_warps, num_stages),
     )(qr, kr, vr, mr)
-    out = (out if rp == rows else out[:, :rows]).reshape(b, kh, t, g, h).transpose(0, 2, 1, 3, 4)
-    return out.reshape(b, t, n, h)
+    per_head = h // mh
+    out = pl.pallas_call(
+        _merge_kernel,
+        grid=(b, n, tp // mt, per_head),
+        in_specs=[
+            pl.BlockSpec((1, 1, splits, mt, mh), lambda i, j, r, c: (i, j, 0, r, c)),
+            pl.BlockSpec((1, 1, splits, mt), lambda i, j, r, c: (i, j, 0, r)),
+            pl.BlockSpec((1, 1, splits, mt), lambda i, j, r, c: (i, j, 0, r)),
+        ],
+        out_specs=pl.BlockSpec((1, mt, mh), lambda i, j, r, c: (i, r, j * per_head + c)),
+        out_shape=jax.ShapeDtypeStruct((b, tp, n * h), q.dtype),
+        interpret=interpret,
+        compiler_params=_params(interpret, 4, 2),
+    )(acc, top, total)
+    return out[:, :t].reshape(b, t, n, h)

@@ -1,4 +1,4 @@
-"""The one-kernel flow-step attention (`pi05.nn.pallas_attention`) against `attend`, interpreted on a CPU."""
+"""The split-KV flow-step attention (`pi05.nn.pallas_attention`) against `attend`, interpreted on a CPU."""
 
 from __future__ import annotations
 
@@ -13,9 +13,10 @@ from pi05.nn.pallas_attention import flow_attention
 @pytest.mark.parametrize(
     "b,t,n,kh,s,bq,bk",
     [
-        (1, 50, 8, 1, 90, 32, 32),  # the flow step's shape, scaled down: 8 heads on one key head
+        (1, 50, 8, 1, 90, 64, 32),  # the flow step's shape, scaled down: 8 heads on one key head
         (2, 7, 4, 2, 33, 16, 16),  # two key heads, keys and rows not multiples of the blocks
-        (1, 3, 2, 2, 16, 16, 16),  # one query head per key head
+        (1, 3, 2, 2, 16, 16, 16),  # one query head per key head, a single key block
+        (1, 40, 2, 1, 70, 16, 32),  # several row blocks
     ],
 )
 def test_equals_attend_under_a_mask(b, t, n, kh, s, bq, bk):
@@ -26,7 +27,7 @@ def test_equals_attend_under_a_mask(b, t, n, kh, s, bq, bk):
     v = jr.normal(k2, (b, s, kh, h))
     # A padded prefix (the last keys invisible to all) and a random mask elsewhere; every row sees key 0.
     mask = (jr.uniform(k3, (b, t, s)) > 0.4).at[:, :, 0].set(True).at[:, :, s - 3 :].set(False)
-    got = flow_attention(q, k, v, mask, block_q=bq, block_k=bk, interpret=True)
+    got = flow_attention(q, k, v, mask, block_t=bq, block_k=bk, merge_t=16, merge_h=16, interpret=True)
     ref = attend(q, k, v, mask)
     assert got.shape == ref.shape
     assert jnp.allclose(got, ref, atol=1e-5, rtol=1e-5)
@@ -38,9 +39,9 @@ def test_masked_keys_do_not_matter():
     k = jr.normal(jr.key(2), (b, s, kh, h))
     v = jr.normal(jr.key(3), (b, s, kh, h))
     mask = jnp.broadcast_to(jnp.arange(s) < 20, (b, t, s))
-    a = flow_attention(q, k, v, mask, block_q=16, block_k=16, interpret=True)
+    a = flow_attention(q, k, v, mask, block_t=16, block_k=16, interpret=True)
     noisy = k.at[:, 20:].set(1e3), v.at[:, 20:].set(-1e3)
-    b_ = flow_attention(q, *noisy, mask, block_q=16, block_k=16, interpret=True)
+    b_ = flow_attention(q, *noisy, mask, block_t=16, block_k=16, interpret=True)
     assert jnp.allclose(a, b_, atol=1e-6)
 
 
@@ -64,7 +65,8 @@ def test_bad_shapes_name_what_was_expected():
 def test_sample_actions_with_the_pallas_attention_equal_xla(unstacked):
     """`attn_impl="pallas"` through the whole model (prefix, cache, flow steps), interpreted here.
 
-    Unstacked, the flow steps write into per-layer buffers, which the Pallas path rounds up to 64 keys."""
+    Unstacked, the flow steps write into per-layer buffers, which the Pallas path rounds up to
+    `KEY_BLOCK` keys; the prefix (more than `MAX_QUERIES` queries) runs XLA's attention."""
     import pi05
 
     from .helpers import observation, small
@@ -75,3 +77,12 @@ def test_sample_actions_with_the_pallas_attention_equal_xla(unstacked):
     ref = pi05.sample_actions(m, obs, noise=noise, num_steps=2)
     got = pi05.sample_actions(pi05.with_config(m, attn_impl="pallas"), obs, noise=noise, num_steps=2)
     assert jnp.allclose(got, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_a_row_that_sees_nothing_is_zero_and_finite():
+    q = jr.normal(jr.key(4), (1, 3, 2, 16))
+    k = jr.normal(jr.key(5), (1, 20, 1, 16))
+    mask = jnp.ones((1, 3, 20), bool).at[:, 1].set(False)
+    out = flow_attention(q, k, k, mask, block_t=16, block_k=16, interpret=True)
+    assert jnp.all(jnp.isfinite(out)) and jnp.all(out[:, 1] == 0)
+    assert jnp.allclose(out[:, 0], attend(q, k, k, mask)[:, 0], atol=1e-5)
