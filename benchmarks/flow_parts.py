@@ -99,10 +99,9 @@ def _ops_of(hlo: str, kernel: str) -> str:
     return m.group(1) + ": " + ",".join(dict.fromkeys(o for o in ops if o not in ("parameter", "constant")))
 
 
-def model_step(iters: int, attn: str = "xla", config: str = "pi05") -> dict:
-    """One flow step of the full-size π0.5's `sample_actions` (XLA), device time by kernel and the HLO."""
+def build(config: str = "pi05"):
+    """The full-size model (random bf16 weights, unstacked, unrolled) and its benchmark observation."""
     import pi05
-    from pi05.vla import flow_field, flow_modulations, prefill
 
     try:
         from benchmarks import inference as binf
@@ -110,11 +109,23 @@ def model_step(iters: int, attn: str = "xla", config: str = "pi05") -> dict:
         import inference as binf  # type: ignore[no-redef]
     from recipes import zoo
 
-    cfg = dataclasses.replace(zoo.config(config), dtype="bfloat16", attn_impl=attn, unroll=True)
-    model = pi05.unstack_layers(binf.random_model(cfg, jnp.bfloat16))
-    obs = binf.observation(cfg, 1, 200)
-    prefix, _, cache = jax.jit(prefill)(model, obs)
-    velocity, buf = flow_field(model, obs, cache, prefix.expert_mask, prefix.expert_start)
+    cfg = dataclasses.replace(zoo.config(config), dtype="bfloat16", unroll=True)
+    return pi05.unstack_layers(binf.random_model(cfg, jnp.bfloat16)), binf.observation(cfg, 1, 200)
+
+
+def model_step(iters: int, model, obs, attn: str = "xla") -> dict:
+    """One flow step of `model`'s `sample_actions` under `attn`, device time by kernel and the HLO."""
+    import pi05
+    from pi05.vla import flow_field, flow_modulations, prefill
+
+    model = pi05.with_config(model, attn_impl=attn)
+    cfg = model.config
+    # The prefix's cache by shape only, filled at random (compiling the prefill would double the call).
+    cache = jax.eval_shape(lambda m, o: prefill(m, o)[2], model, obs)
+    cache = jax.tree.map(lambda a: jr.normal(jr.key(4), a.shape, a.dtype), cache)
+    visible = jnp.ones((1, cache.capacity), bool)
+    start = jnp.full((1,), cache.capacity, jnp.int32)
+    velocity, buf = flow_field(model, obs, cache, visible, start)
     mods = jax.tree.map(lambda a: a[0], flow_modulations(model, 1, 10))
     x = jr.normal(jr.key(3), (1, cfg.action_horizon, cfg.action_dim))
     step = jax.jit(lambda x, m, b: velocity(x, jnp.float32(1.0), m, b)[0])
@@ -126,7 +137,8 @@ def model_step(iters: int, attn: str = "xla", config: str = "pi05") -> dict:
     kinds = {name: _ops_of(hlo, name) for name in by}
     t = common.timeit(compiled, x, mods, buf, iters=iters)
     print(
-        f"model flow step: wall median {t['median_ms']:.3f} ms, device {sum(by.values()) / 1e3:.3f} ms",
+        f"model flow step ({attn}): wall median {t['median_ms']:.3f} ms, "
+        f"device {sum(by.values()) / 1e3:.3f} ms",
         flush=True,
     )
     for n, us in list(by.items())[:25]:
@@ -160,7 +172,11 @@ def main():
     name = f"flow_parts_{jax.devices()[0].platform}{args.tag}"
     common.save(name, res)
     if on_gpu and not args.skip_model:
-        res["model_step"] = {a: model_step(args.iters, a) for a in args.attns.split(",")}
+        model, obs = build()
+        res["model_step"] = {}
+        for a in args.attns.split(","):
+            res["model_step"][a] = model_step(args.iters, model, obs, a)
+            common.save(name, res)
     print("saved", common.save(name, res))
 
 

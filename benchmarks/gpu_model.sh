@@ -13,7 +13,8 @@
 # attention (`attn_impl="pallas"`, flow steps and decoding) in `sample_actions`, against XLA's, same card:
 #   (session 25: flow_kernels_gpu_s25{,b}, inference_gpu_s25{,_pallas,b,b_fused}, flow_parts_gpu_s25c, H200;
 #   session 24: flow_kernels_gpu_s24b, profile_gpu_s24*, inference_gpu_s24{d,e}_*. Retag before a call.)
-#   1. flow_parts_gpu_s25d: the flow step's attention, XLA against the kernel's tilings            (~30 s)
+#   1. flow_parts_gpu_s25d: the flow step's attention, XLA against the kernel's tilings, and one flow
+#      step of the full model with each attention, by kernel                                      (~120 s)
 #   2. inference_gpu_s25d_pallas: sample_actions b1 with attn_impl="pallas"                       (~140 s)
 #   3. inference_gpu_s25d: the same with XLA's attention (when the budget allows)                 (~150 s)
 set -uo pipefail
@@ -39,7 +40,7 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step flow_parts_gpu_s25d 30 python benchmarks/flow_parts.py --skip-model --tag _s25d
+step flow_parts_gpu_s25d 60 python benchmarks/flow_parts.py --attns pallas,xla --tag _s25d
 step inference_gpu_s25d_pallas 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer \
   --attn pallas --tag _s25d_pallas
 step inference_gpu_s25d 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25d
