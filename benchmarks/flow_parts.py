@@ -58,6 +58,7 @@ def attention(layers: int, interpret: bool, measure, quick: bool) -> dict:
         ("64 rows, 128 keys, 8 warps", split(num_warps=8)),
         ("64 rows, 128 keys, merge 64x32", split(merge_t=64, merge_h=32)),
         ("64 rows, 128 keys, merge 16x128", split(merge_h=128)),
+        ("64 rows, 128 keys, XLA's merge", split(merge="xla")),
         ("64 rows, 64 keys", split(block_k=64)),
         ("32 rows, 128 keys", split(block_t=32)),
     ]
@@ -125,17 +126,22 @@ def model_step(iters: int, model, obs, attn: str = "xla") -> dict:
     cache = jax.tree.map(lambda a: jr.normal(jr.key(4), a.shape, a.dtype), cache)
     visible = jnp.ones((1, cache.capacity), bool)
     start = jnp.full((1,), cache.capacity, jnp.int32)
-    velocity, buf = flow_field(model, obs, cache, visible, start)
+    _, buf = flow_field(model, obs, cache, visible, start)
     mods = jax.tree.map(lambda a: a[0], flow_modulations(model, 1, 10))
     x = jr.normal(jr.key(3), (1, cfg.action_horizon, cfg.action_dim))
-    step = jax.jit(lambda x, m, b: velocity(x, jnp.float32(1.0), m, b)[0])
-    compiled = step.lower(x, mods, buf).compile()
+
+    def one_step(model, obs, cache, x, mods, buf):  # the weights are arguments, as in `sample_actions`
+        velocity, _ = flow_field(model, obs, cache, visible, start)
+        return velocity(x, jnp.float32(1.0), mods, buf)[0]
+
+    args = (model, obs, cache, x, mods, buf)
+    compiled = jax.jit(one_step).lower(*args).compile()
     hlo = compiled.as_text()
     if os.environ.get("OUT"):  # the device call's folder that comes back: the HLO, to read offline
         Path(os.environ["OUT"], f"flow_step_hlo_{attn}.txt").write_text(hlo)
-    by = fk.device_by_kernel(compiled, (x, mods, buf))
+    by = fk.device_by_kernel(compiled, args)
     kinds = {name: _ops_of(hlo, name) for name in by}
-    t = common.timeit(compiled, x, mods, buf, iters=iters)
+    t = common.timeit(compiled, *args, iters=iters)
     print(
         f"model flow step ({attn}): wall median {t['median_ms']:.3f} ms, "
         f"device {sum(by.values()) / 1e3:.3f} ms",

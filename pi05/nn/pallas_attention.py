@@ -66,7 +66,16 @@ def _merge_kernel(acc_ref, max_ref, sum_ref, o_ref):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("block_t", "block_k", "merge_t", "merge_h", "num_warps", "num_stages", "interpret"),
+    static_argnames=(
+        "block_t",
+        "block_k",
+        "merge_t",
+        "merge_h",
+        "merge",
+        "num_warps",
+        "num_stages",
+        "interpret",
+    ),
 )
 def flow_attention(
     q: Float[Array, "b t n h"],
@@ -78,6 +87,7 @@ def flow_attention(
     block_k: int = KEY_BLOCK,
     merge_t: int = 16,
     merge_h: int = 64,
+    merge: str = "pallas",
     num_warps: int = 4,
     num_stages: int = 2,
     interpret: bool = False,
@@ -85,7 +95,7 @@ def flow_attention(
     """Softmax attention of pre-scaled queries over keys under a boolean mask: key blocks, then a merge.
 
     `block_t` query rows and `block_k` keys per program (powers of two, >= 16); the merge takes
-    `merge_t` rows and `merge_h` of the head dim per program."""
+    `merge_t` rows and `merge_h` of the head dim per program, or is left to XLA (`merge="xla"`)."""
     b, t, n, h = q.shape
     s, kh = k.shape[1], k.shape[2]
     if k.shape != (b, s, kh, h) or v.shape != k.shape:
@@ -132,6 +142,13 @@ def flow_attention(
         interpret=interpret,
         compiler_params=_params(interpret, num_warps, num_stages),
     )(qr, kr, vr, mr)
+    if merge == "xla":
+        w = jnp.exp(top - top.max(axis=2, keepdims=True))  # [b, n, splits, tp]
+        num = jnp.einsum("bnst,bnsth->btnh", w, acc)
+        den = jnp.einsum("bnst,bnst->btn", w, total)[..., None]
+        return (num / jnp.maximum(den, 1e-30)).astype(q.dtype)[:, :t]
+    if merge != "pallas":
+        raise ValueError(f"flow_attention: merge expected 'pallas' or 'xla', got {merge!r}")
     per_head = h // mh
     out = pl.pallas_call(
         _merge_kernel,

@@ -19,7 +19,8 @@ from pi05.nn.pallas_attention import flow_attention
         (1, 40, 2, 1, 70, 16, 32),  # several row blocks
     ],
 )
-def test_equals_attend_under_a_mask(b, t, n, kh, s, bq, bk):
+@pytest.mark.parametrize("merge", ["pallas", "xla"])
+def test_equals_attend_under_a_mask(b, t, n, kh, s, bq, bk, merge):
     h = 32
     k0, k1, k2, k3 = jr.split(jr.key(0), 4)
     q = jr.normal(k0, (b, t, n, h)) * h**-0.5
@@ -27,7 +28,9 @@ def test_equals_attend_under_a_mask(b, t, n, kh, s, bq, bk):
     v = jr.normal(k2, (b, s, kh, h))
     # A padded prefix (the last keys invisible to all) and a random mask elsewhere; every row sees key 0.
     mask = (jr.uniform(k3, (b, t, s)) > 0.4).at[:, :, 0].set(True).at[:, :, s - 3 :].set(False)
-    got = flow_attention(q, k, v, mask, block_t=bq, block_k=bk, merge_t=16, merge_h=16, interpret=True)
+    got = flow_attention(
+        q, k, v, mask, block_t=bq, block_k=bk, merge_t=16, merge_h=16, merge=merge, interpret=True
+    )
     ref = attend(q, k, v, mask)
     assert got.shape == ref.shape
     assert jnp.allclose(got, ref, atol=1e-5, rtol=1e-5)
