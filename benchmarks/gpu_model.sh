@@ -17,7 +17,9 @@
 #   1. flow_parts_gpu_s25d: the flow step's attention, XLA against the kernel's tilings, and one flow
 #      step of the full model with each attention, by kernel                                      (~120 s)
 #   2. inference_gpu_s25d_pallas: sample_actions b1 with attn_impl="pallas"                       (~140 s)
-#   3. inference_gpu_s25d: the same with XLA's attention (when the budget allows)                 (~150 s)
+#   3. inference_gpu_s25d: the same with XLA's attention                                          (~150 s)
+#   4. inference_gpu_s25d_slots: XLA's attention with the flow buffer rounded up to 128 slots
+#      (`--flow-slots 128`: no pads of the probabilities and values for the p.v GEMM)             (~150 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -45,4 +47,6 @@ step flow_parts_gpu_s25d 120 python benchmarks/flow_parts.py --attns pallas,xla 
 step inference_gpu_s25d_pallas 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer \
   --attn pallas --tag _s25d_pallas
 step inference_gpu_s25d 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer --tag _s25d
+step inference_gpu_s25d_slots 130 python benchmarks/inference.py --unroll --batches 1 --skip-infer \
+  --flow-slots 128 --tag _s25d_slots
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

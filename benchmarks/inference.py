@@ -96,6 +96,12 @@ def main():
         action="store_true",
         help="SigLIP's patch embedding as the convolution (before session 24)",
     )
+    p.add_argument(
+        "--flow-slots",
+        type=int,
+        default=None,
+        help="round the flow steps' key buffers up to a multiple of this (pi05.vla.FLOW_SLOTS_MULTIPLE)",
+    )
     p.add_argument("--unroll", action="store_true", help="unroll layers and flow steps (no loop overhead)")
     p.add_argument("--stacked", action="store_true", help="with --unroll: keep the stacked layer layout")
     p.add_argument(
@@ -109,6 +115,8 @@ def main():
 
     if args.conv_stem:
         common.use_conv_stem()
+    if args.flow_slots:
+        pi05.vla.FLOW_SLOTS_MULTIPLE = args.flow_slots
     cfg = zoo.config(args.config)
     cfg = dataclasses.replace(cfg, dtype=args.dtype, attn_impl=args.attn, unroll=args.unroll)
     if args.image_size:
@@ -142,7 +150,16 @@ def main():
         )
     )
     pre = jax.jit(lambda m, o: prefill(m, o)[2])
-    rows, results = [], {"config": cfg.name, "dtype": args.dtype, "attn": args.attn, "ceilings": ceil}
+    rows, results = (
+        [],
+        {
+            "config": cfg.name,
+            "dtype": args.dtype,
+            "attn": args.attn,
+            "flow_slots": args.flow_slots,
+            "ceilings": ceil,
+        },
+    )
     results["layers"] = "unstacked" if unstack else "stacked"
     results["unroll"] = args.unroll
     for b in [int(x) for x in args.batches.split(",")]:

@@ -478,6 +478,13 @@ def cached_velocity(
     return velocity
 
 
+# The flow buffer's slots are rounded up to a multiple of this under XLA's attention (1: none). On an
+# H200 the optimised HLO pads the probabilities and the values from 1 018 to 1 024 keys for the p·v GEMM
+# in every layer and step (session 25); a rounded buffer would make those pads unnecessary. Untimed:
+# `benchmarks/inference.py --flow-slots 128` sets it for an A/B run.
+FLOW_SLOTS_MULTIPLE = 1
+
+
 def flow_field(
     model: VLA, obs: Observation, cache: KVCache, visible: Bool[Array, "b s"], start: Int[Array, " b"]
 ) -> tuple[Callable, KVCache | None]:
@@ -496,7 +503,8 @@ def flow_field(
     p = cache.capacity
     # The Pallas attention reads keys in blocks of `KEY_BLOCK`: a buffer rounded up to them (the extra
     # slots masked) spares it a padded copy of every layer's keys and values per step.
-    cap = p + t if cfg.attn_impl != "pallas" else -(-(p + t) // KEY_BLOCK) * KEY_BLOCK
+    multiple = KEY_BLOCK if cfg.attn_impl == "pallas" else FLOW_SLOTS_MULTIPLE
+    cap = -(-(p + t) // multiple) * multiple
     buffer = cache.with_capacity(cap)
     b = obs.batch_size
 

@@ -63,3 +63,19 @@ def test_flow_kernels_benchmark_runs_interpreted(tmp_path, monkeypatch):
     assert out["step"]["max_abs_diff_pallas_attention"] < 0.05 * out["step"]["ref_max_abs"]
     [att] = out["attention"]["kernel"]
     assert att["us"] > 0 and att["max_abs_diff"] < 0.05
+
+
+@pytest.mark.slow
+def test_flow_parts_benchmark_runs_interpreted(tmp_path, monkeypatch):
+    from benchmarks import common, flow_parts
+
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    monkeypatch.setattr(flow_parts, "ROWS", 20)
+    monkeypatch.setattr(flow_parts, "PREFIX", 100)
+    monkeypatch.setattr(flow_parts, "HD", 64)
+    monkeypatch.setattr(sys, "argv", ["flow_parts.py", "--quick", "--tag", "_test"])
+    flow_parts.main()
+    out = json.loads((tmp_path / "flow_parts_cpu_test.json").read_text())
+    att = out["attention"]
+    assert set(att) == {"xla attend", "64 rows, 128 keys"}
+    assert att["64 rows, 128 keys"]["max_abs_diff"] < 0.05  # the kernel against XLA's attend

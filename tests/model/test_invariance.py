@@ -101,6 +101,22 @@ def test_in_place_flow_buffer_equals_read_only_cache(name):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
+def test_rounded_flow_buffer_changes_nothing(monkeypatch):
+    """`FLOW_SLOTS_MULTIPLE` rounds the flow buffer up; the extra slots are masked, the actions equal."""
+    import pi05.vla as vla
+
+    u = pi05.unstack_layers(small())
+    obs = observation(u)
+    noise = jr.normal(jr.key(9), (obs.batch_size, u.config.action_horizon, u.config.action_dim))
+    want = pi05.sample_actions(u, obs, noise=noise, num_steps=3)
+    monkeypatch.setattr(vla, "FLOW_SLOTS_MULTIPLE", 64)
+    prefix, _, cache = prefill(u, obs)
+    _, state = vla.flow_field(u, obs, cache, prefix.expert_mask, prefix.expert_start)
+    assert state is not None and state.capacity % 64 == 0 and state.capacity > cache.capacity + 4
+    got = pi05.sample_actions(u, obs, noise=noise, num_steps=3)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
 def test_integrate_threads_state():
     def velocity(x, t, extra, s):
         return jnp.zeros_like(x) + s, s + 1.0
