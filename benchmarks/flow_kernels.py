@@ -52,14 +52,7 @@ def device_us(fn, args, calls: int = 3) -> float:
     """Device time per call (µs): the kernels' durations in a trace of `calls` calls, summed.
 
     Wall time would mostly measure the launch of a call this small (~0.4 ms for 18 GEMMs)."""
-    for _ in range(2):
-        common.sync(fn(*args))
-    with tempfile.TemporaryDirectory() as d:
-        with jax.profiler.trace(d):
-            for _ in range(calls):
-                common.sync(fn(*args))
-        events, _ = bprofile.device_events(Path(d))
-    return sum(us for _, us in events) / calls
+    return sum(device_by_kernel(fn, args, calls).values())
 
 
 def device_by_kernel(fn, args, calls: int = 3) -> dict[str, float]:
