@@ -38,8 +38,7 @@ from pi05._util import assemble
 from pi05.expert import ActionHead, HeadConfig, Suffix
 from pi05.gemma import GemmaConfig, Mixture, Remat, StreamModulation
 from pi05.nn import KVCache, make_attn_mask
-from pi05.nn.attention import AttentionImpl
-from pi05.nn.pallas_attention import KEY_BLOCK
+from pi05.nn.attention import KEY_BLOCK, AttentionImpl
 from pi05.siglip import Siglip, SiglipConfig
 from pi05.token_loss import token_ce
 from pi05.unstack import is_unstacked, stack_layers, unstack_layers  # noqa: F401  (pi05.vla.unstack_layers)

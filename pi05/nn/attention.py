@@ -28,6 +28,7 @@ BIG_NEG = -2.3819763e38
 # GPU, for tests), XLA's einsums for longer ones (the prefix). A row with no visible key gives the mean of
 # the values under "xla" and zeros under "pallas": only padding queries have such rows.
 MAX_QUERIES = 64
+KEY_BLOCK = 128  # the Pallas attention's keys per program; the flow buffer is rounded up to it under "pallas"
 AttentionImpl = Literal["xla", "cudnn", "pallas"]
 
 

@@ -28,8 +28,9 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 from jaxtyping import Array, Bool, Float
 
+from pi05.nn.attention import KEY_BLOCK
+
 _NEG = -1e30
-KEY_BLOCK = 128  # keys per program (the default `block_k`); the flow buffer is rounded up to it
 
 
 def _params(interpret: bool, warps: int, stages: int):
