@@ -6,11 +6,10 @@
 
 Each of π0.5's expert GEMMs at batch 1 multiplies 50 rows by one layer's weight; 18 layers' worth of
 one shape run in one jitted call (distinct weights, as the layers are), timed synchronised, and the
-time per GEMM is set against the weight read at the copy bandwidth measured in the same call. Then each
-layer's attention (50 queries x 8 heads over a 1 024-key cache), XLA's `attend` against the one-kernel
-`pi05.nn.pallas_attention` in a few tilings. Then a whole flow step (18 expert layers: adaRMS norms,
-fused QKV, attention over 1 018 keys in 1 024 slots, O, the GeGLU MLP) with XLA's GEMMs, with the
-kernel's, and with XLA's GEMMs and the Pallas attention.
+time per GEMM is set against the weight read at the copy bandwidth measured in the same call. Then a
+whole flow step (18 expert layers: adaRMS norms, fused QKV, attention over 1 018 keys in the model's
+rounded buffer, O, the GeGLU MLP) with XLA's GEMMs, with the kernel's, and with XLA's GEMMs and the
+split-KV Pallas attention. `benchmarks/flow_parts.py` times the attention's variants alone.
 Writes benchmarks/results/flow_kernels_<platform><tag>.json.
 """
 
@@ -103,37 +102,6 @@ def configs(quick: bool):
     return out
 
 
-def attention_configs(quick: bool) -> list[dict]:
-    """(block_t, block_k, warps) of the split-KV `flow_attention` to time (50 rows pad to 64)."""
-    grid = [(64, 128, 4)] if quick else [(64, 128, 4), (64, 128, 8), (64, 64, 4), (32, 128, 4), (16, 128, 4)]
-    return [dict(block_t=a, block_k=b, num_warps=w) for a, b, w in grid]
-
-
-def attention_table(layers: int, interpret: bool, measure, quick: bool) -> dict:
-    """µs per layer's attention of the flow step (50 queries x 8 heads over one key head's cache,
-    rounded up to `KEY_BLOCK` keys as the model's Pallas path does), XLA's `attend` against
-    `flow_attention`."""
-    s = -(-(PREFIX + ROWS) // KEY_BLOCK) * KEY_BLOCK
-    q = jr.normal(jr.key(11), (1, ROWS, HEADS, HEAD_DIM), jnp.bfloat16) * HEAD_DIM**-0.5
-    kv = [(jr.normal(jr.key(500 + i), (1, s, 1, HEAD_DIM), jnp.bfloat16),) * 2 for i in range(layers)]
-    mask = jnp.broadcast_to(jnp.arange(s) < PREFIX + ROWS, (1, ROWS, s))
-    ref = jax.jit(lambda q, kv: [attend(q, k, v, mask) for k, v in kv])
-    row = {"keys": s, "xla_us": measure(ref, q, kv) / layers, "kernel": []}
-    want = ref(q, kv)[0].astype(jnp.float32)
-    for cfg in attention_configs(quick):
-        f = jax.jit(
-            lambda q, kv, cfg=cfg: [flow_attention(q, k, v, mask, interpret=interpret, **cfg) for k, v in kv]
-        )
-        try:
-            us = measure(f, q, kv) / layers
-            err = float(jnp.abs(f(q, kv)[0].astype(jnp.float32) - want).max())
-        except Exception as e:  # a tiling Triton cannot compile: record it, go on
-            row["kernel"].append({**cfg, "error": str(e).splitlines()[0][:200]})
-            continue
-        row["kernel"].append({**cfg, "us": us, "max_abs_diff": err})
-    return row
-
-
 def fits(cfg, k, n):
     return n % cfg["block_n"] == 0 and k % cfg["split"] == 0 and (k // cfg["split"]) % cfg["block_k"] == 0
 
@@ -186,7 +154,7 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="CPU smoke: interpreted kernel, 2 layers, one config")
     p.add_argument("--xla-only", action="store_true", help="XLA's GEMMs only (for an XLA_FLAGS variant)")
-    p.add_argument("--step-only", action="store_true", help="only the flow step (no GEMM or attention table)")
+    p.add_argument("--step-only", action="store_true", help="only the flow step (no GEMM table)")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--tag", default="")
     args = p.parse_args()
@@ -228,18 +196,6 @@ def main():
                 print(f"         best kernel {b['us']:.2f} us/GEMM: {best[name]}", flush=True)
         res["gemm"][name] = row
         common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res)
-    if not args.xla_only and not args.step_only:
-        res["attention"] = att = attention_table(layers, interpret, measure, args.quick)
-        ok = [c for c in att["kernel"] if "us" in c]
-        best_att = min(ok, key=lambda c: c["us"]) if ok else None
-        print(
-            f"attention ({att['keys']} keys): XLA {att['xla_us']:.2f} us/layer"
-            + (
-                f", best kernel {best_att['us']:.2f} us: {best_att}" if best_att else ", no kernel config ran"
-            ),
-            flush=True,
-        )
-        common.save(f"flow_kernels_{jax.devices()[0].platform}{args.tag}", res)
     # One flow step: 18 layers, XLA's GEMMs and (per shape) the best kernel config.
     params = layer_params(layers)
     mods = [
@@ -270,7 +226,7 @@ def main():
     variants = {k: (mm, attend) for k, mm in variants.items()}
     if (
         not args.xla_only and not args.step_only
-    ):  # XLA's GEMMs with the one-kernel attention (`pi05.nn.pallas_attention`)
+    ):  # XLA's GEMMs with the split-KV attention (`pi05.nn.pallas_attention`)
         variants["pallas_attention"] = (xla_mm, functools.partial(flow_attention, interpret=interpret))
     outs = {}
     for vname, (mm, att) in variants.items():

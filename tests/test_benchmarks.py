@@ -61,8 +61,6 @@ def test_flow_kernels_benchmark_runs_interpreted(tmp_path, monkeypatch):
     assert set(out["gemm"]) == {"qkv", "o", "gate_up", "down"}
     assert out["step"]["max_abs_diff"] < 0.05 * out["step"]["ref_max_abs"]
     assert out["step"]["max_abs_diff_pallas_attention"] < 0.05 * out["step"]["ref_max_abs"]
-    [att] = out["attention"]["kernel"]
-    assert att["us"] > 0 and att["max_abs_diff"] < 0.05
 
 
 @pytest.mark.slow
