@@ -25,8 +25,9 @@ BIG_NEG = -2.3819763e38
 
 # "xla": einsums and a softmax; "cudnn": cuDNN's fused attention; "pallas": for up to `MAX_QUERIES` queries
 # (flow steps, decoding) split-KV Pallas (Triton) kernels (`pi05.nn.pallas_attention`; interpreted off a
-# GPU, for tests), XLA's einsums for longer ones (the prefix). A row with no visible key gives the mean of
-# the values under "xla" and zeros under "pallas": only padding queries have such rows.
+# GPU, for tests), XLA's einsums for longer ones (the prefix); for inference: the kernels define no
+# backward pass. A row with no visible key gives the mean of the values under "xla" and zeros under
+# "pallas": only padding queries have such rows.
 MAX_QUERIES = 64
 KEY_BLOCK = 128  # the Pallas attention's keys per program; the flow buffer is rounded up to it under "pallas"
 AttentionImpl = Literal["xla", "cudnn", "pallas"]
