@@ -26,6 +26,7 @@ from pi05.vla import (
     VLA,
     Observation,
     _streams,
+    buffer_slots,
     cached_velocity,
     flow_field,
     flow_modulations,
@@ -38,7 +39,7 @@ from pi05.vla import (
 class Generated(eqx.Module):
     tokens: Int[Array, "b n"]  # pad_id after EOS
     lengths: Int[Array, " b"]  # tokens up to and including EOS (N where none)
-    cache: KVCache  # prefix + every generated token (capacity P + N)
+    cache: KVCache  # prefix + every generated token (capacity C >= P + N: `vla.buffer_slots`)
     cache_mask: Bool[Array, "b c"]  # valid slots: the valid prefix and the generated tokens up to EOS
     next_position: Int[Array, " b"]  # position of the token after the last valid one
 
@@ -72,8 +73,9 @@ def generate(
     h_last = jnp.take_along_axis(prefix_out, last[:, None, None], axis=1)[:, 0]
     keys = None if key is None else jr.split(key, n + 1)
     first = _pick(model.llm.embedder.logits(h_last), None if keys is None else keys[0], temperature)
-    cache = cache.with_capacity(p + n)
-    slots = jnp.arange(p + n)
+    cap = buffer_slots(model.config, p + n)  # unused slots past p + n stay masked
+    cache = cache.with_capacity(cap)
+    slots = jnp.arange(cap)
     stacked_keys = None if keys is None else keys[1:]
     eos = jnp.int32(-1 if eos_id is None else eos_id)
 
@@ -81,7 +83,7 @@ def generate(
         cache, tok, done = carry
         i, k = xs
         x = model.llm.embedder.embed(tok[:, None], model.config.compute_dtype)
-        mask = (slots < p)[None, :] & jnp.pad(prefix.mask, ((0, 0), (0, n)))
+        mask = (slots < p)[None, :] & jnp.pad(prefix.mask, ((0, 0), (0, cap - p)))
         mask = (mask | ((slots >= p) & (slots <= p + i))[None, :])[:, None, :]
         outs, cache = model.llm(_streams(model, x), (n_valid + i)[:, None], mask, cache=cache)
         nxt = _pick(model.llm.embedder.logits(present(outs[0])[:, 0]), k, temperature)
@@ -99,7 +101,8 @@ def generate(
         tokens=tokens,
         lengths=lengths,
         cache=KVCache(cache.k, cache.v),
-        cache_mask=jnp.concatenate([prefix.mask, gen_valid], axis=1),
+        # Slots past p + n (a buffer rounded up for the Pallas attention, `buffer_slots`) hold nothing.
+        cache_mask=jnp.pad(jnp.concatenate([prefix.mask, gen_valid], axis=1), ((0, 0), (0, cap - p - n))),
         next_position=n_valid + lengths,
     )
 
@@ -134,7 +137,7 @@ def _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key) ->
     prefix_visible = (
         obs.token_mask if obs.token_expert_mask is None else obs.token_expert_mask & obs.token_mask
     )
-    n_img = gen.cache_mask.shape[1] - obs.tokens.shape[1] - max_subtask_tokens
+    n_img = len(model.config.cameras) * model.config.vision.num_patches  # the prefix's image tokens
     visible = jnp.concatenate(
         [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
     )

@@ -484,6 +484,14 @@ def cached_velocity(
 FLOW_SLOTS_MULTIPLE = 1
 
 
+def buffer_slots(cfg: VLAConfig, n: int) -> int:
+    """The slots of a KV buffer that must hold `n` keys: rounded up to the Pallas attention's key block
+    under `attn_impl="pallas"` (the kernel then reads it without a padded copy; the extra slots are
+    masked), else to `FLOW_SLOTS_MULTIPLE`."""
+    multiple = KEY_BLOCK if cfg.attn_impl == "pallas" else FLOW_SLOTS_MULTIPLE
+    return -(-n // multiple) * multiple
+
+
 def flow_field(
     model: VLA, obs: Observation, cache: KVCache, visible: Bool[Array, "b s"], start: Int[Array, " b"]
 ) -> tuple[Callable, KVCache | None]:
@@ -502,9 +510,7 @@ def flow_field(
     p = cache.capacity
     # The Pallas attention reads keys in blocks of `KEY_BLOCK`: a buffer rounded up to them (the extra
     # slots masked) spares it a padded copy of every layer's keys and values per step.
-    multiple = KEY_BLOCK if cfg.attn_impl == "pallas" else FLOW_SLOTS_MULTIPLE
-    cap = -(-(p + t) // multiple) * multiple
-    buffer = cache.with_capacity(cap)
+    buffer = cache.with_capacity(buffer_slots(cfg, p + t))
     b = obs.batch_size
 
     def velocity(x, time, modulation, buf: KVCache):

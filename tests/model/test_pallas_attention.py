@@ -89,3 +89,21 @@ def test_a_row_that_sees_nothing_is_zero_and_finite():
     out = flow_attention(q, k, k, mask, block_t=16, block_k=16, interpret=True)
     assert jnp.all(jnp.isfinite(out)) and jnp.all(out[:, 1] == 0)
     assert jnp.allclose(out[:, 0], attend(q, k, k, mask)[:, 0], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_infer_with_the_pallas_attention_equals_xla():
+    """Hierarchical inference under `attn_impl="pallas"`: the decoding cache is rounded up to
+    `KEY_BLOCK` slots (masked) and each decoded token's attention runs the kernels, interpreted here."""
+    import pi05
+
+    from .helpers import observation, small
+
+    m = pi05.unstack_layers(small())
+    obs = observation(m, batch=2, key=7)
+    noise = jr.normal(jr.key(8), (2, m.config.action_horizon, m.config.action_dim))
+    kw = dict(max_subtask_tokens=3, eos_id=-1, noise=noise, num_steps=2)
+    ref = pi05.infer(m, obs, **kw)
+    got = pi05.infer(pi05.with_config(m, attn_impl="pallas"), obs, **kw)
+    assert jnp.array_equal(got.subtask, ref.subtask)
+    assert jnp.allclose(got.actions, ref.actions, atol=1e-4, rtol=1e-4)
