@@ -144,6 +144,23 @@ def _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key) ->
     return gen, visible
 
 
+def _guided(v_text, v_images, w: float, s_text, s_images):
+    """The guided velocity field `(1 + w)·v_text − w·v_images`, carrying both fields' states."""
+    if s_text is None:
+
+        def velocity(x, t, *extra):
+            return (1.0 + w) * v_text(x, t, *extra) - w * v_images(x, t, *extra)
+
+        return velocity, None
+
+    def stateful(x, t, extra, s):
+        a, s1 = v_text(x, t, extra, s[0])
+        c, s2 = v_images(x, t, extra, s[1])
+        return (1.0 + w) * a - w * c, (s1, s2)
+
+    return stateful, (s_text, s_images)
+
+
 def infer(
     model: VLA,
     obs: Observation,
@@ -154,14 +171,26 @@ def infer(
     noise: Float[Array, "b h a"] | None = None,
     num_steps: int = 10,
     temperature: float = 0.0,
+    guidance: float = 0.0,
 ) -> Inferred:
-    """Hierarchical inference: subtask text first, then the action chunk conditioned on it."""
+    """Hierarchical inference: subtask text first, then the action chunk conditioned on it.
+
+    `guidance` w > 0 steers the flow toward what the text asks (classifier-free guidance on the
+    language): v = v_text + w·(v_text − v_images), where v_images is the expert's velocity with the
+    prompt and the decoded subtask hidden from it (the images alone). Two expert passes per step."""
     cfg = model.config
     b = obs.batch_size
     kgen, knoise = (None, None) if key is None else jr.split(key)
     noise = initial_noise(model, b, knoise, noise, "infer")
     gen, visible = _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, kgen)
     velocity, state = flow_field(model, obs, gen.cache, visible, gen.next_position)
+    if guidance < 0:
+        raise ValueError(f"guidance: expected >= 0, got {guidance}")
+    if guidance > 0:
+        n_img = len(cfg.cameras) * cfg.vision.num_patches
+        no_text = visible.at[:, n_img:].set(False)
+        images_only, state_u = flow_field(model, obs, gen.cache, no_text, gen.next_position)
+        velocity, state = _guided(velocity, images_only, guidance, state, state_u)
     mods = flow_modulations(model, b, num_steps)
     actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods, state=state)
     return Inferred(gen.tokens, gen.lengths, actions)

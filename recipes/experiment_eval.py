@@ -37,10 +37,12 @@ CHANCE_FOLLOW = 0.2  # language_following: five distinct items, a random first p
 
 
 @eqx.filter_jit
-def _hierarchical(model, obs, key, n_sub: int, steps: int, eos: int):
+def _hierarchical(model, obs, key, n_sub: int, steps: int, eos: int, guidance: float = 0.0):
     import pi05
 
-    out = pi05.infer(model, obs, max_subtask_tokens=n_sub, eos_id=eos, key=key, num_steps=steps)
+    out = pi05.infer(
+        model, obs, max_subtask_tokens=n_sub, eos_id=eos, key=key, num_steps=steps, guidance=guidance
+    )
     return out.actions, out.subtask, out.subtask_lengths
 
 
@@ -212,7 +214,7 @@ class VLAPolicy:
             eos = self.layout.text.eos_id
             if prev is None:
                 actions, sub, lengths = _hierarchical(
-                    self.model, o, key, p.max_subtask_tokens, p.flow_steps, eos
+                    self.model, o, key, p.max_subtask_tokens, p.flow_steps, eos, p.guidance
                 )
             else:
                 actions, sub, lengths = _hierarchical_rtc(

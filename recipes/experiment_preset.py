@@ -112,6 +112,8 @@ class Preset:
     action_dim: int = 7
     execute: int = 5
     flow_steps: int = 5
+    # Classifier-free guidance on the language at evaluation (`pi05.infer(guidance=...)`; 0: none).
+    guidance: float = 0.0
     max_subtask_tokens: int = 12
     batch_size: int = 32
     weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight per kind, override
