@@ -144,6 +144,12 @@ def _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key) ->
     return gen, visible
 
 
+def _images_only(model: VLA, visible: Bool[Array, "b s"]) -> Bool[Array, "b s"]:
+    """The expert's visible slots with the text (prompt, decoded subtask) hidden: the images alone."""
+    n_img = len(model.config.cameras) * model.config.vision.num_patches
+    return visible.at[:, n_img:].set(False)
+
+
 def _guided(v_text, v_images, w: float, s_text, s_images):
     """The guided velocity field `(1 + w)·v_text − w·v_images`, carrying both fields' states."""
     if s_text is None:
@@ -187,8 +193,7 @@ def infer(
     if guidance < 0:
         raise ValueError(f"guidance: expected >= 0, got {guidance}")
     if guidance > 0:
-        n_img = len(cfg.cameras) * cfg.vision.num_patches
-        no_text = visible.at[:, n_img:].set(False)
+        no_text = _images_only(model, visible)
         images_only, state_u = flow_field(model, obs, gen.cache, no_text, gen.next_position)
         velocity, state = _guided(velocity, images_only, guidance, state, state_u)
     mods = flow_modulations(model, b, num_steps)
