@@ -194,7 +194,10 @@ def infer(
         raise ValueError(f"guidance: expected >= 0, got {guidance}")
     if guidance > 0:
         no_text = _images_only(model, visible)
-        images_only, state_u = flow_field(model, obs, gen.cache, no_text, gen.next_position)
+        # As in training with the text hidden (`Prefix.expert_start`): the expert's tokens follow the
+        # last visible token, here the valid image tokens (positions count valid tokens, images first).
+        start = jnp.sum(no_text.astype(jnp.int32), axis=1)
+        images_only, state_u = flow_field(model, obs, gen.cache, no_text, start)
         velocity, state = _guided(velocity, images_only, guidance, state, state_u)
     mods = flow_modulations(model, b, num_steps)
     actions = flow.integrate(velocity, noise, num_steps, unroll=cfg.unroll, per_step=mods, state=state)

@@ -112,8 +112,11 @@ class Preset:
     action_dim: int = 7
     execute: int = 5
     flow_steps: int = 5
-    # Classifier-free guidance on the language at evaluation (`pi05.infer(guidance=...)`; 0: none).
+    # Classifier-free guidance on the language at evaluation (`pi05.infer(guidance=...)`; 0: none), and
+    # the share of post-training examples whose text the expert does not see (it learns the images-only
+    # velocity that guidance steers away from; 0: always sees it).
     guidance: float = 0.0
+    text_dropout: float = 0.0
     max_subtask_tokens: int = 12
     batch_size: int = 32
     weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight per kind, override
@@ -212,6 +215,10 @@ class Preset:
         check_state_dims(self.prompt_state_dims, "Preset.prompt_state_dims")
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"Preset.state_dropout: expected in [0, 1), got {self.state_dropout!r}")
+        if not 0.0 <= self.text_dropout < 1.0:
+            raise ValueError(f"Preset.text_dropout: expected in [0, 1), got {self.text_dropout!r}")
+        if self.guidance < 0.0:
+            raise ValueError(f"Preset.guidance: expected >= 0, got {self.guidance!r}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"Preset.ema_decay: expected in (0, 1) or None, got {self.ema_decay!r}")
         lp = self.loader_processes

@@ -115,8 +115,17 @@ class SceneTokenize(Tokenize):
     # counted, so the run's summary shows what was dropped (the TIAGo's long prompt leaves its chunks
     # the least room). Shared by the loader's worker threads, hence the lock.
     flow_only: FlowOnlyCounter = dataclasses.field(default_factory=FlowOnlyCounter, compare=False)
+    # The probability that the flow expert sees none of an example's text (`Preset.text_dropout`): it then
+    # learns the images-only velocity that `pi05.infer(guidance=...)` steers away from.
+    text_dropout: float = 0.0
 
     def __call__(self, ex, rng):
+        out = self._tokenize(ex, rng)
+        if self.text_dropout and "token_expert_mask" in out and rng.random() < self.text_dropout:
+            out = {**out, "token_expert_mask": np.zeros_like(out["token_expert_mask"])}
+        return out
+
+    def _tokenize(self, ex, rng):
         kind = Kind(ex.get("kind", "ME"))
         if kind == Kind.WD and ex.get("boxes") is not None:
             out = dict(ex)
@@ -127,14 +136,14 @@ class SceneTokenize(Tokenize):
             and not self.state_in_prompt
             and source_task(ex.get("source")) in self.state_tasks
         ):
-            return dataclasses.replace(self, state_in_prompt=True, state_tasks=())(ex, rng)
+            return dataclasses.replace(self, state_in_prompt=True, state_tasks=())._tokenize(ex, rng)
         try:
             out = super().__call__(ex, rng)
         except DataError:
             if self.fast is None or kind == Kind.HL:
                 raise
             # A chunk whose FAST tokens do not fit max_token_len trains the flow loss only.
-            out = dataclasses.replace(self, fast=None)(ex, rng)
+            out = dataclasses.replace(self, fast=None)._tokenize(ex, rng)
             self.flow_only.add(str(ex.get("source", kind.value)))
         if kind == Kind.HL and self.hl_flow:
             out["token_expert_mask"] = out["token_mask"].copy()
@@ -172,6 +181,7 @@ def make_loader(
         control_in_prompt=False,
         hl_flow=hl_flow,
         flow_only=flow_only if flow_only is not None else FlowOnlyCounter(),
+        text_dropout=preset.text_dropout if hl_flow else 0.0,
     )
     steps = [
         Normalize(stats),

@@ -154,3 +154,18 @@ def test_state_dims_show_only_the_chosen_dims_in_the_prompt():
     for bad in [(), (1, 1), (0.5,), [0], (True,), 3]:
         with pytest.raises(ValueError, match=r"Tokenize\.state_dims"):
             dataclasses.replace(base, state_dims=bad)
+
+
+def test_text_dropout_hides_the_text_from_the_expert_only():
+    layout = PromptLayout(default(), PromptConfig.small(max_len=96, state_bins=32))
+    keep = SceneTokenize(layout, fast=_Fast(8), control_in_prompt=False)
+    always = dataclasses.replace(keep, text_dropout=0.999)
+    a = keep(_example(), np.random.default_rng(0))
+    b = always(_example(), np.random.default_rng(0))
+    assert a["token_expert_mask"].any() and not b["token_expert_mask"].any()
+    for k in ("tokens", "token_mask", "token_loss_mask"):  # the backbone's view and targets unchanged
+        np.testing.assert_array_equal(a[k], b[k])
+    rng = np.random.default_rng(1)
+    some = dataclasses.replace(keep, text_dropout=0.3)
+    share = np.mean([not some(_example(), rng)["token_expert_mask"].any() for _ in range(400)])
+    assert 0.22 < share < 0.38  # drawn once per example, not twice
