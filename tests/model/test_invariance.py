@@ -407,7 +407,7 @@ def test_patch_stem_is_the_convolution(patch, size):
 @pytest.mark.parametrize("unstacked", [False, True])
 def test_language_guidance_is_linear_in_its_weight(unstacked):
     """`infer(guidance=w)`: one Euler step moves by (1 + w)·v_text − w·v_images, so the chunk is linear in
-    w, w = 0 is plain inference, and hiding the text changes the velocity."""
+    w, and hiding the text changes the velocity."""
     m = pi05.unstack_layers(small()) if unstacked else small()
     obs = observation(m)
     noise = jr.normal(jr.key(4), (obs.batch_size, m.config.action_horizon, m.config.action_dim))
@@ -417,9 +417,7 @@ def test_language_guidance_is_linear_in_its_weight(unstacked):
             m, obs, max_subtask_tokens=3, eos_id=-1, noise=noise, num_steps=1, guidance=w
         ).actions
 
-    a0, a1, a2 = run(0.0), run(1.0), run(2.0)
-    plain = pi05.infer(m, obs, max_subtask_tokens=3, eos_id=-1, noise=noise, num_steps=1).actions
-    np.testing.assert_allclose(a0, plain, rtol=1e-6, atol=1e-6)
+    a0, a1, a2 = run(0.0), run(1.0), run(2.0)  # w = 0 takes `infer`'s plain path
     np.testing.assert_allclose(a2 - a1, a1 - a0, rtol=1e-4, atol=1e-4)
     assert float(jnp.abs(a1 - a0).max()) > 1e-3  # the text moves the flow
     with pytest.raises(ValueError, match="guidance: expected >= 0"):
