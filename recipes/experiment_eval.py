@@ -217,6 +217,8 @@ class VLAPolicy:
                     self.model, o, key, p.max_subtask_tokens, p.flow_steps, eos, p.guidance
                 )
             else:
+                if p.guidance:
+                    raise ValueError(f"Preset.guidance: expected 0 with real-time chunking, got {p.guidance}")
                 actions, sub, lengths = _hierarchical_rtc(
                     self.model, o, key, *rtc_args, p.max_subtask_tokens, p.flow_steps, eos
                 )
