@@ -137,17 +137,21 @@ def _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key) ->
     prefix_visible = (
         obs.token_mask if obs.token_expert_mask is None else obs.token_expert_mask & obs.token_mask
     )
-    n_img = len(model.config.cameras) * model.config.vision.num_patches  # the prefix's image tokens
+    n_img = _image_tokens(model)
     visible = jnp.concatenate(
         [gen.cache_mask[:, :n_img], prefix_visible, gen.cache_mask[:, n_img + obs.tokens.shape[1] :]], axis=1
     )
     return gen, visible
 
 
+def _image_tokens(model: VLA) -> int:
+    """How many image tokens open the prefix (and the decoding cache)."""
+    return len(model.config.cameras) * model.config.vision.num_patches
+
+
 def _images_only(model: VLA, visible: Bool[Array, "b s"]) -> Bool[Array, "b s"]:
     """The expert's visible slots with the text (prompt, decoded subtask) hidden: the images alone."""
-    n_img = len(model.config.cameras) * model.config.vision.num_patches
-    return visible.at[:, n_img:].set(False)
+    return visible.at[:, _image_tokens(model) :].set(False)
 
 
 def _guided(v_text, v_images, w: float, s_text, s_images):
@@ -184,14 +188,14 @@ def infer(
     `guidance` w > 0 steers the flow toward what the text asks (classifier-free guidance on the
     language): v = v_text + w·(v_text − v_images), where v_images is the expert's velocity with the
     prompt and the decoded subtask hidden from it (the images alone). Two expert passes per step."""
+    if guidance < 0:
+        raise ValueError(f"guidance: expected >= 0, got {guidance}")
     cfg = model.config
     b = obs.batch_size
     kgen, knoise = (None, None) if key is None else jr.split(key)
     noise = initial_noise(model, b, knoise, noise, "infer")
     gen, visible = _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, kgen)
     velocity, state = flow_field(model, obs, gen.cache, visible, gen.next_position)
-    if guidance < 0:
-        raise ValueError(f"guidance: expected >= 0, got {guidance}")
     if guidance > 0:
         no_text = _images_only(model, visible)
         # As in training with the text hidden (`Prefix.expert_start`): the expert's tokens follow the

@@ -105,6 +105,8 @@ def flow_attention(
         raise ValueError(f"flow_attention: query heads ({n}) must be a multiple of key heads ({kh})")
     if mask.shape != (b, t, s):
         raise ValueError(f"flow_attention: mask expected shape {(b, t, s)}, got {mask.shape}")
+    if merge not in ("pallas", "xla"):
+        raise ValueError(f"flow_attention: merge expected 'pallas' or 'xla', got {merge!r}")
     rep = n // kh
     bt = min(block_t, max(16, pl.next_power_of_2(t)))
     tp = pl.cdiv(t, bt) * bt
@@ -148,8 +150,6 @@ def flow_attention(
         num = jnp.einsum("bnst,bnsth->btnh", w, acc)
         den = jnp.einsum("bnst,bnst->btn", w, total)[..., None]
         return (num / jnp.maximum(den, 1e-30)).astype(q.dtype)[:, :t]
-    if merge != "pallas":
-        raise ValueError(f"flow_attention: merge expected 'pallas' or 'xla', got {merge!r}")
     per_head = h // mh
     out = pl.pallas_call(
         _merge_kernel,
