@@ -42,6 +42,7 @@ class Generated(eqx.Module):
     cache: KVCache  # prefix + every generated token (capacity C >= P + N: `vla.buffer_slots`)
     cache_mask: Bool[Array, "b c"]  # valid slots: the valid prefix and the generated tokens up to EOS
     next_position: Int[Array, " b"]  # position of the token after the last valid one
+    passes: Int[Array, ""] | int = 0  # backbone passes after the prefill (a checked draft: 1 + the loop's)
 
 
 def _pick(logits: Float[Array, "b v"], key: PRNGKeyArray | None, temperature: float) -> Int[Array, " b"]:
@@ -61,8 +62,10 @@ def generate(
     pad_id: int = 0,
     temperature: float = 0.0,
     key: PRNGKeyArray | None = None,
+    draft: Array | None = None,  # checked by `check_draft`: its error names the field
 ) -> Generated:
-    """Decode up to `max_new_tokens` tokens after the prompt, greedy (temperature 0) or sampled."""
+    """Decode up to `max_new_tokens` tokens after the prompt, greedy (temperature 0) or sampled; with a
+    `draft` of the tokens, greedy speculative decoding (`decode_after`)."""
     if max_new_tokens < 1:
         raise ValueError(f"max_new_tokens: expected >= 1, got {max_new_tokens}")
     prefix, prefix_out, cache = prefill(model, obs)
@@ -76,6 +79,7 @@ def generate(
         pad_id=pad_id,
         temperature=temperature,
         key=key,
+        draft=draft,
     )
 
 
@@ -96,9 +100,19 @@ def decode_after(
     pad_id: int = 0,
     temperature: float = 0.0,
     key: PRNGKeyArray | None = None,
+    draft: Array | None = None,  # checked by `check_draft`: its error names the field
 ) -> Generated:
     """`generate`'s decoding loop after the prefill: from the prefix's valid mask, its last valid token's
-    output (`last_hidden`) and its KV cache."""
+    output (`last_hidden`) and its KV cache.
+
+    `draft` (`[B, max_new_tokens]` token ids, greedy decoding only) is a guess of the tokens, typically
+    the subtask decoded at the previous control step: one pass over the whole draft checks it (greedy
+    speculative decoding), and the step-by-step loop runs only from the first token the model would not
+    have chosen (for the whole batch: from the earliest such token among its examples). Any draft gives
+    the tokens of greedy decoding without it (up to the rounding of a many-token pass against one-token
+    passes); a right one costs one pass instead of `max_new_tokens`. Ids after an EOS in the draft are
+    free (as is everything after the model's EOS); ids outside the vocabulary are clipped into it.
+    """
     b, p = prefix_mask.shape
     n = max_new_tokens
     n_valid = jnp.sum(prefix_mask.astype(jnp.int32), axis=1)
@@ -109,22 +123,35 @@ def decode_after(
     slots = jnp.arange(cap)
     stacked_keys = None if keys is None else keys[1:]
     eos = jnp.int32(-1 if eos_id is None else eos_id)
+    prefix_slots = jnp.pad(prefix_mask, ((0, 0), (0, cap - p))) & (slots < p)[None, :]
 
-    def step(carry, xs):
-        cache, tok, done = carry
-        i, k = xs
+    def one_token(cache, tok, i):
+        """Token `tok` ([B]) at new-token index `i`: its KV written to slot p + i, the next token's logits."""
         x = model.llm.embedder.embed(tok[:, None], model.config.compute_dtype)
-        mask = (slots < p)[None, :] & jnp.pad(prefix_mask, ((0, 0), (0, cap - p)))
-        mask = (mask | ((slots >= p) & (slots <= p + i))[None, :])[:, None, :]
+        mask = (prefix_slots | ((slots >= p) & (slots <= p + i))[None, :])[:, None, :]
         outs, cache = model.llm(_streams(model, x), (n_valid + i)[:, None], mask, cache=cache)
-        nxt = _pick(model.llm.embedder.logits(present(outs[0])[:, 0]), k, temperature)
-        emitted = jnp.where(done, jnp.int32(pad_id), tok)
-        done = done | (tok == eos)
-        return (cache, nxt, done), emitted
+        return model.llm.embedder.logits(present(outs[0])[:, 0]), cache
 
-    init = (cache, first, jnp.zeros((b,), bool))
-    (cache, _, _), tokens = jax.lax.scan(step, init, (jnp.arange(n, dtype=jnp.int32), stacked_keys))
-    tokens = tokens.T
+    if draft is not None:
+        tokens, cache, passes = _drafted(
+            model, draft, n, first, cache, one_token, prefix_slots, n_valid, p, eos, temperature
+        )
+    else:
+
+        def step(carry, xs):
+            cache, tok, done = carry
+            i, k = xs
+            logits, cache = one_token(cache, tok, i)
+            nxt = _pick(logits, k, temperature)
+            emitted = jnp.where(done, jnp.int32(pad_id), tok)
+            done = done | (tok == eos)
+            return (cache, nxt, done), emitted
+
+        init = (cache, first, jnp.zeros((b,), bool))
+        (cache, _, _), tokens = jax.lax.scan(step, init, (jnp.arange(n, dtype=jnp.int32), stacked_keys))
+        tokens, passes = tokens.T, n
+    if draft is not None:  # the scan pads after EOS as it goes; the drafted tokens are padded here
+        tokens = jnp.where(_after_eos(tokens, eos), jnp.int32(pad_id), tokens)
     is_eos = tokens == eos
     lengths = jnp.where(jnp.any(is_eos, axis=1), jnp.argmax(is_eos, axis=1) + 1, n).astype(jnp.int32)
     gen_valid = jnp.arange(n)[None, :] < lengths[:, None]
@@ -135,7 +162,64 @@ def decode_after(
         # Slots past p + n (a buffer rounded up for the Pallas attention, `buffer_slots`) hold nothing.
         cache_mask=jnp.pad(jnp.concatenate([prefix_mask, gen_valid], axis=1), ((0, 0), (0, cap - p - n))),
         next_position=n_valid + lengths,
+        passes=passes,
     )
+
+
+def _after_eos(tokens: Int[Array, "b n"], eos: Array) -> Bool[Array, "b n"]:
+    """True at the tokens that follow a row's first EOS."""
+    is_eos = (tokens == eos).astype(jnp.int32)
+    return (jnp.cumsum(is_eos, axis=1) - is_eos) > 0
+
+
+def check_draft(draft: Array, b: int, n: int, temperature: float) -> None:
+    """Raises ValueError, naming `draft`, for a draft of the wrong shape or with sampling."""
+    if temperature > 0.0:
+        raise ValueError(
+            f"draft: speculative decoding is greedy only (temperature 0), got temperature {temperature}"
+        )
+    if tuple(draft.shape) != (b, n) or not jnp.issubdtype(draft.dtype, jnp.integer):
+        raise ValueError(
+            f"draft: expected integer token ids of shape {(b, n)}, got {draft.dtype} {tuple(draft.shape)}"
+        )
+
+
+def _drafted(model, draft, n, first, cache, one_token, prefix_slots, n_valid, p, eos, temperature):
+    """Greedy speculative decoding against `draft`: returns the n raw tokens (not yet padded after EOS),
+    the cache with their keys and values in slots p … p + n − 1, and the number of backbone passes."""
+    b = first.shape[0]
+    check_draft(draft, b, n, temperature)
+    d = jnp.clip(draft.astype(jnp.int32), 0, model.config.vocab_size - 1)
+    cap = cache.capacity
+    slots = jnp.arange(cap)
+    # One pass over the draft: token j at position n_valid + j and slot p + j, causal among the draft.
+    j = jnp.arange(n)
+    mask = prefix_slots[:, None, :] | ((slots[None, :] >= p) & (slots[None, :] <= p + j[:, None]))[None]
+    x = model.llm.embedder.embed(d, model.config.compute_dtype)
+    outs, cache = model.llm(_streams(model, x), n_valid[:, None] + j[None, :], mask, cache=cache)
+    pred = jnp.argmax(model.llm.embedder.logits(present(outs[0])), axis=-1).astype(jnp.int32)
+    # The model's tokens while the draft holds: t_0 from the prefix, t_(j+1) after draft tokens 0 … j.
+    verified = jnp.concatenate([first[:, None], pred[:, :-1]], axis=1)
+    ok = (verified == d) | _after_eos(verified, eos)
+    accepted = jnp.min(jnp.sum(jnp.cumprod(ok.astype(jnp.int32), axis=1), axis=1))  # the batch's shortest run
+    # Tokens 0 … accepted are the model's (the last one its correction); the loop goes on from there.
+    tokens = jnp.where(j[None, :] <= accepted, verified, 0)
+
+    def cond(carry):
+        i, _, tokens = carry
+        done = jnp.any((tokens == eos) & (j[None, :] < i), axis=1)
+        return (i < n) & ~jnp.all(done)
+
+    def body(carry):
+        i, cache, tokens = carry
+        tok = jnp.take_along_axis(tokens, jnp.broadcast_to(i, (b, 1)), axis=1)[:, 0]
+        logits, cache = one_token(KVCache(cache.k, cache.v, jnp.int32(p) + i), tok, i)
+        nxt = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        tokens = jnp.where((j == i + 1)[None, :], nxt[:, None], tokens)
+        return i + 1, cache, tokens
+
+    stop, cache, tokens = jax.lax.while_loop(cond, body, (accepted, cache, tokens))
+    return tokens, cache, 1 + stop - accepted
 
 
 class Inferred(eqx.Module):
@@ -160,10 +244,18 @@ def subtask_velocity(
     return gen, cached_velocity(model, obs, gen.cache, visible, gen.next_position)
 
 
-def _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, key) -> tuple[Generated, Array]:
+def _decode_subtask(
+    model, obs, max_subtask_tokens, eos_id, temperature, key, draft=None
+) -> tuple[Generated, Array]:
     """The decoded subtask and which cache slots the expert sees (the expert-visible prompt, the subtask)."""
     gen = generate(
-        model, obs, max_new_tokens=max_subtask_tokens, eos_id=eos_id, temperature=temperature, key=key
+        model,
+        obs,
+        max_new_tokens=max_subtask_tokens,
+        eos_id=eos_id,
+        temperature=temperature,
+        key=key,
+        draft=draft,
     )
     return gen, subtask_visible(model, obs, gen)
 
@@ -218,19 +310,24 @@ def infer(
     num_steps: int = 10,
     temperature: float = 0.0,
     guidance: float = 0.0,
+    draft: Array | None = None,  # checked by `check_draft`: its error names the field
 ) -> Inferred:
     """Hierarchical inference: subtask text first, then the action chunk conditioned on it.
 
     `guidance` w > 0 steers the flow toward what the text asks (classifier-free guidance on the
     language): v = v_text + w·(v_text − v_images), where v_images is the expert's velocity with the
-    prompt and the decoded subtask hidden from it (the images alone). Two expert passes per step."""
+    prompt and the decoded subtask hidden from it (the images alone). Two expert passes per step.
+
+    `draft` (`[B, max_subtask_tokens]`, greedy only): a guess of the subtask's tokens, such as the
+    previous call's `Inferred.subtask`; it is checked in one pass (`decode_after`) and leaves the result
+    as without it, costing one backbone pass instead of one per token when it is right."""
     if guidance < 0:
         raise ValueError(f"guidance: expected >= 0, got {guidance}")
     cfg = model.config
     b = obs.batch_size
     kgen, knoise = (None, None) if key is None else jr.split(key)
     noise = initial_noise(model, b, knoise, noise, "infer")
-    gen, visible = _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, kgen)
+    gen, visible = _decode_subtask(model, obs, max_subtask_tokens, eos_id, temperature, kgen, draft)
     velocity, state = flow_field(model, obs, gen.cache, visible, gen.next_position)
     if guidance > 0:
         no_text = _images_only(model, visible)

@@ -35,7 +35,7 @@ import jax.random as jr
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from pi05 import flow
-from pi05.decode import Inferred, decode_after, last_hidden, subtask_visible
+from pi05.decode import Inferred, check_draft, decode_after, last_hidden, subtask_visible
 from pi05.vla import (
     VLA,
     Observation,
@@ -199,8 +199,11 @@ def _prefill(model: VLA, obs: Observation, image_tokens: list[Array]):
     return prefix.mask, last_hidden(prefix.mask, out), cache
 
 
-def _decode(model, obs, prefix_mask, h_last, cache, key, *, num_steps, subtask_tokens, eos_id, temperature):
-    """The subtask decoded after the prefill, and what the flow spans read (`_flow_inputs`)."""
+def _decode(
+    model, obs, prefix_mask, h_last, cache, key, draft, *, num_steps, subtask_tokens, eos_id, temperature
+):
+    """The subtask decoded after the prefill (checking `draft` when given), and what the flow spans read
+    (`_flow_inputs`)."""
     gen = decode_after(
         model,
         prefix_mask,
@@ -210,6 +213,7 @@ def _decode(model, obs, prefix_mask, h_last, cache, key, *, num_steps, subtask_t
         eos_id=eos_id,
         temperature=temperature,
         key=key,
+        draft=draft,
     )
     visible = subtask_visible(model, obs, gen)
     flow_in = _flow_inputs(model, obs, gen.cache, visible, gen.next_position, num_steps)
@@ -219,7 +223,11 @@ def _decode(model, obs, prefix_mask, h_last, cache, key, *, num_steps, subtask_t
 class StagedInfer(_Stages):
     """Compiled stages of `pi05.infer` (no guidance): the vision encoder, the prefill, the subtask's
     decoding, then the Euler loop in `flow_segments` spans; dispatched back to back like
-    `StagedSampler`. Returns `infer`'s `Inferred`, the same values (`tests/model/test_staged.py`)."""
+    `StagedSampler`. Returns `infer`'s `Inferred`, the same values (`tests/model/test_staged.py`).
+
+    `drafted=True` (greedy only) compiles the decoding stage with a draft of the subtask's tokens
+    (`pi05.infer`'s `draft`): each call takes `draft=` (say the previous call's `subtask`; none: a
+    wrong guess of zeros), checked in one pass."""
 
     def __init__(
         self,
@@ -232,22 +240,29 @@ class StagedInfer(_Stages):
         temperature: float = 0.0,
         flow_segments: int | None = None,
         progress: bool = False,
+        drafted: bool = False,
     ):
         super().__init__(model, example, num_steps, flow_segments, progress)
         if max_subtask_tokens < 1:
             raise ValueError(f"max_subtask_tokens: expected >= 1, got {max_subtask_tokens}")
         self.temperature = temperature
+        self.drafted, self.max_subtask_tokens = drafted, max_subtask_tokens
+        draft = None
+        if drafted:
+            draft = jnp.zeros((example.batch_size, max_subtask_tokens), jnp.int32)
+            check_draft(draft, example.batch_size, max_subtask_tokens, temperature)
         self._vision = self._build("vision", embed_images, model, example)
         tokens = jax.eval_shape(embed_images, model, example)
         self._prefill = self._build("prefill", _prefill, model, example, tokens)
         mask, h_last, cache = jax.eval_shape(_prefill, model, example, tokens)
-        decode_fn = lambda m, o, pm, h, c, k: _decode(
+        decode_fn = lambda m, o, pm, h, c, k, d: _decode(
             m,
             o,
             pm,
             h,
             c,
             k,
+            d,
             num_steps=num_steps,
             subtask_tokens=max_subtask_tokens,
             eos_id=eos_id,
@@ -255,8 +270,8 @@ class StagedInfer(_Stages):
         )
         key = jax.eval_shape(lambda: jr.key(0)) if temperature > 0 else None
         # Not donated: the decoding grows the prefill's cache into a larger buffer (a new array).
-        self._decode = self._build("decode", decode_fn, model, example, mask, h_last, cache, key)
-        _, flow_in = jax.eval_shape(decode_fn, model, example, mask, h_last, cache, key)
+        self._decode = self._build("decode", decode_fn, model, example, mask, h_last, cache, key, draft)
+        _, flow_in = jax.eval_shape(decode_fn, model, example, mask, h_last, cache, key, draft)
         self._build_spans(example, *flow_in)
 
     def __call__(
@@ -265,9 +280,17 @@ class StagedInfer(_Stages):
         *,
         key: PRNGKeyArray | None = None,
         noise: Float[Array, "b h a"] | None = None,
+        draft: Array | None = None,
     ) -> Inferred:
         model = self.model
         self._check(obs)
+        if draft is not None and not self.drafted:
+            raise ValueError("draft: this StagedInfer was compiled without one (build it with drafted=True)")
+        if self.drafted:
+            b, n = obs.batch_size, self.max_subtask_tokens
+            draft = jnp.zeros((b, n), jnp.int32) if draft is None else draft
+            check_draft(draft, b, n, self.temperature)
+            draft = draft.astype(jnp.int32)
         kgen, knoise = (None, None) if key is None else jr.split(key)  # as `infer` splits it
         if self.temperature > 0 and kgen is None:
             raise ValueError("StagedInfer: temperature > 0 needs a `key`")
@@ -275,6 +298,6 @@ class StagedInfer(_Stages):
         tokens = self._vision(model, obs)
         mask, h_last, cache = self._prefill(model, obs, tokens)
         (subtask, lengths), flow_in = self._decode(
-            model, obs, mask, h_last, cache, kgen if self.temperature > 0 else None
+            model, obs, mask, h_last, cache, kgen if self.temperature > 0 else None, draft
         )
         return Inferred(subtask, lengths, self._run_spans(obs, *flow_in, x))

@@ -115,3 +115,23 @@ def test_staged_infer_is_infer(layout, temperature):
     if temperature > 0:
         with pytest.raises(ValueError, match="temperature > 0 needs a `key`"):
             staged(obs, noise=jnp.zeros_like(want.actions))
+
+
+def test_drafted_staged_infer_is_infer():
+    from pi05.staged import StagedInfer
+
+    m = small()
+    obs = observation(m)
+    kw = dict(max_subtask_tokens=3, eos_id=7, num_steps=4)
+    want = jax.jit(lambda m, o, k: pi05.infer(m, o, key=k, **kw))(m, obs, jr.key(4))
+    staged = StagedInfer(m, obs, flow_segments=2, drafted=True, **kw)
+    for draft in (want.subtask, None, jnp.full_like(want.subtask, 99)):
+        got = staged(obs, key=jr.key(4), draft=draft)
+        np.testing.assert_array_equal(got.subtask, want.subtask)
+        np.testing.assert_allclose(got.actions, want.actions, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"draft: expected integer token ids of shape \(2, 3\)"):
+        staged(obs, key=jr.key(4), draft=want.subtask[:1])
+    with pytest.raises(ValueError, match="draft: this StagedInfer was compiled without one"):
+        StagedInfer(m, obs, flow_segments=1, **kw)(obs, key=jr.key(4), draft=want.subtask)
+    with pytest.raises(ValueError, match="draft: speculative decoding is greedy only"):
+        StagedInfer(m, obs, drafted=True, temperature=0.5, **kw)
