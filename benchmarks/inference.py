@@ -98,6 +98,36 @@ def time_staged(stages, call, want, obs, noise, iters: int) -> dict:
     return {**t, "compile_s": stages.compile_s, "max_abs_diff": diff, "row": row}
 
 
+def time_drafts(model, obs, noise, drafts: dict, kw: dict, want, iters: int, rows: list) -> dict:
+    """Times `infer` with each draft of the subtask (greedy speculative decoding); per draft: the
+    backbone passes the decoding took, whether the subtask is the plain one, the actions' largest
+    difference from `want` (plain `infer`)."""
+    drafted = jax.jit(lambda m, o, n, d: pi05.infer(m, o, noise=n, draft=d, **kw))
+    passes = jax.jit(
+        lambda m, o, d: pi05.generate(m, o, max_new_tokens=kw["max_subtask_tokens"], draft=d).passes
+    )
+    t0 = time.perf_counter()
+    compiled = drafted.lower(model, obs, noise, next(iter(drafts.values()))).compile()
+    out = {"infer_draft_compile_s": time.perf_counter() - t0}
+    for label, d in drafts.items():
+        got = compiled(model, obs, noise, d)
+        e = common.timeit(lambda o, n, d=d: compiled(model, o, n, d).actions, obs, noise, iters=iters)
+        e["passes"] = int(passes(model, obs, d))
+        e["same_subtask"] = bool(jnp.all(got.subtask == drafts["right"])) if "right" in drafts else None
+        e["max_abs_diff"] = float(jnp.max(jnp.abs(got.actions - want)))
+        out[f"infer_draft_{label}"] = e
+        rows.append(
+            (
+                f"infer b=1, {label} draft",
+                f"median {e['median_ms']:.2f} ms  min {e['min_ms']:.2f} ms  ({e['passes']} backbone passes "
+                f"for {kw['max_subtask_tokens']} tokens; same subtask {e['same_subtask']}; "
+                f"max |diff| {e['max_abs_diff']:.2g})",
+            )
+        )
+        print(rows[-1], flush=True)
+    return out
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--config", default="pi05")
@@ -138,6 +168,13 @@ def main():
         default="",
         help="comma-separated flow-segment counts: also time `pi05.staged.StagedInfer` with each, "
         "against `infer`",
+    )
+    p.add_argument(
+        "--draft",
+        action="store_true",
+        help="also time `infer` with a draft of the subtask (greedy speculative decoding): the right one "
+        "(the previous call's subtask, a control loop's steady state) and a wrong one (zeros); with "
+        "--staged-infer, the drafted `StagedInfer` too",
     )
     p.add_argument("--skip-infer", action="store_true", help="no hierarchical `infer` (saves its compile)")
     args = p.parse_args()
@@ -249,8 +286,14 @@ def main():
             r["infer"] = ti
             r["infer_compile_s"] = time.perf_counter() - t0
             common.save(name, results)
+            kw = dict(max_subtask_tokens=args.subtask_tokens, eos_id=-1, num_steps=10)
+            subtask = jax.jit(lambda m, o, n: pi05.infer(m, o, noise=n, **kw).subtask)(model, obs, noise)  # noqa: B023
+            drafts = {"right": subtask, "wrong": jnp.zeros_like(subtask)} if args.draft else {}
+            if drafts:
+                want = inf_c(model, obs, noise)
+                r.update(time_drafts(model, obs, noise, drafts, kw, want, args.iters, rows))
+                common.save(name, results)
             for k in counts(args.staged_infer):
-                kw = dict(max_subtask_tokens=args.subtask_tokens, eos_id=-1, num_steps=10)
                 st = StagedInfer(model, obs, flow_segments=k, **kw)
                 want = inf_c(model, obs, noise)
                 entry = time_staged(
@@ -260,6 +303,14 @@ def main():
                 rows.append((f"staged infer b=1, {k} flow spans", entry["row"]))
                 print(rows[-1], flush=True)
                 common.save(name, results)
+                if drafts:
+                    st = StagedInfer(model, obs, flow_segments=k, drafted=True, **kw)
+                    call = lambda o, n, st=st, d=subtask: st(o, noise=n, draft=d).actions
+                    entry = time_staged(st, call, want, obs, noise, args.iters)
+                    results.setdefault("batch_1_staged_infer_right_draft", {})[str(k)] = entry
+                    rows.append((f"staged infer b=1, {k} flow spans, right draft", entry["row"]))
+                    print(rows[-1], flush=True)
+                    common.save(name, results)
             # Each decoded token reads the whole backbone stream, the tied embedding (logits) and the cache.
             backbone_bytes = sum(
                 x.size * x.dtype.itemsize
@@ -270,11 +321,13 @@ def main():
             decode_ms = (backbone_bytes + kv_bytes) / (ceil["copy_tb_s"] * 1e12) * 1e3
             r["decode_gb_per_token"] = (backbone_bytes + kv_bytes) / 1e9
             r["infer_floor_ms"] = floor_ms + args.subtask_tokens * decode_ms
+            r["infer_floor_one_pass_ms"] = floor_ms + decode_ms  # a right draft: the tokens in one pass
             rows.append(
                 (
                     f"infer ({args.subtask_tokens}-token subtask) b=1",
                     f"median {ti['median_ms']:.2f} ms  min {ti['min_ms']:.2f} ms  "
-                    f"(floor {r['infer_floor_ms']:.2f} ms: + {decode_ms:.2f} ms per token)",
+                    f"(floor {r['infer_floor_ms']:.2f} ms: + {decode_ms:.2f} ms per token; "
+                    f"{r['infer_floor_one_pass_ms']:.2f} ms for one pass)",
                 )
             )
         print(common.table(rows[-4:] if b == 1 else rows[-3:]), flush=True)

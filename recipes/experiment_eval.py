@@ -21,6 +21,7 @@ language-following rate with a Wilson CI (chance: 1 in 5 items).
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 from typing import Any
@@ -112,6 +113,7 @@ class VLAPolicy:
             task.action_dim, bool(task.robot.holonomic_base), getattr(task, "control", "joint")
         )
         self.subtasks: list[list[str]] = []  # per call: the decoded subtask of every episode
+        self.subtask_ids: list[list[tuple[int, ...]]] = []  # per hierarchical call: its tokens up to EOS
         self.prompts: list[list[str]] = []  # per call: every episode's prompt
         self.places: list[list[str]] = []  # per call, with `subtask_where`: where the named item is
         self.holding: list[np.ndarray] = []  # per call with 'sim' in the observation: the hand holds an item
@@ -229,6 +231,9 @@ class VLAPolicy:
                 for row, n in zip(sub, lengths, strict=True)
             ]
             self.subtasks.append([text.decode(i) for i in ids])
+            self.subtask_ids.append(
+                [tuple(int(t) for t in row[:n]) for row, n in zip(sub, lengths, strict=True)]
+            )
         elif prev is None:  # flat, or expert_hl (its subtask is in the prefix)
             actions = _flat(self.model, o, key, p.flow_steps)
         else:
@@ -288,6 +293,17 @@ def place_while_empty(policy: VLAPolicy) -> dict[str, float] | None:
         "place_while_empty_calls": float(empty.mean()),
         "place_while_empty_episodes": float(empty.any(0).mean()),
     }
+
+
+def subtask_repeats(policy: VLAPolicy) -> float | None:
+    """Share of an episode's decoding calls after its first whose subtask tokens (up to EOS) are the
+    previous call's: how often the previous subtask as a draft (`pi05.infer(draft=...)`) would be right,
+    one backbone pass instead of one per token. None without two hierarchical calls."""
+    if len(policy.subtask_ids) < 2:
+        return None
+    ids = policy.subtask_ids
+    same = [a == b for prev, cur in itertools.pairwise(ids) for a, b in zip(prev, cur, strict=True)]
+    return float(np.mean(same))
 
 
 def summarise(rubric: dict) -> dict[str, Any]:
@@ -365,6 +381,9 @@ def evaluate_task(preset, task, policy, *, seed: int, video_episodes: int = 0) -
     empty = place_while_empty(policy) if isinstance(policy, VLAPolicy) else None
     if empty is not None:
         summary.update(empty)
+    repeats = subtask_repeats(policy) if isinstance(policy, VLAPolicy) else None
+    if repeats is not None:
+        summary["subtask_repeats"] = repeats
     return summary, result
 
 
@@ -503,6 +522,13 @@ def write_report(run_dir: Path, preset, results: dict[str, dict[str, dict]], inf
                 f"- language following among the {m} episodes with a pick: {k} / {m} first picks are the "
                 f"named item (95 % CI [{lo:.2f}, {hi:.2f}]; a random pick: {CHANCE_FOLLOW:.2f}); "
                 f"{lf['picked']:.2f} of the episodes picked anything"
+            )
+        repeats = {t: main[t]["subtask_repeats"] for t in tasks if "subtask_repeats" in main.get(t, {})}
+        if repeats:
+            lines.append(
+                "- decoded subtasks the same as the call before (a draft from it is right: "
+                "`pi05.infer(draft=...)`, one backbone pass): "
+                + ", ".join(f"{t} {v:.2f}" for t, v in repeats.items())
             )
         if lf is not None:
             ok = lf["follow_ci95"][0] > CHANCE_FOLLOW

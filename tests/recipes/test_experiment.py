@@ -302,6 +302,14 @@ def test_subtask_names_prompt_item():
     assert experiment_eval.subtask_names_prompt_item(SimpleNamespace(subtasks=[], prompts=[])) is None  # type: ignore[arg-type]
 
 
+def test_subtask_repeats_counts_calls_that_repeat_the_previous_subtask():
+    from types import SimpleNamespace
+
+    ids = [[(1, 2), (5,)], [(1, 2), (6,)], [(1, 3), (6,)]]  # per call, per episode
+    assert experiment_eval.subtask_repeats(SimpleNamespace(subtask_ids=ids)) == 2 / 4  # type: ignore[arg-type]
+    assert experiment_eval.subtask_repeats(SimpleNamespace(subtask_ids=ids[:1])) is None  # type: ignore[arg-type]
+
+
 def test_chunk_relative_round_trip():
     rng = np.random.default_rng(0)
     rel = experiment_data.relative_dims(12, holonomic=True)
