@@ -9,17 +9,13 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Next call (session 27). Session 26's calls
-# (inference_gpu_s26{,_pallas,b,b_pallas,c,d_pdl}, flow_parts_gpu_s26, H200) timed the staged sampler and
-# ran out of device time before XLA's programmatic dependent launch (PDL) had a same-process baseline:
-#   (session 25: flow_kernels_gpu_s25{,b}, inference_gpu_s25{,_pallas,b,b_fused}, flow_parts_gpu_s25c, H200;
-#   session 24: flow_kernels_gpu_s24b, profile_gpu_s24*, inference_gpu_s24{d,e}_*. Retag before a call.)
-#   1. inference_gpu_s27_unstack: sample_actions b1 with the layers straight-line and the flow steps
-#      in a loop (`--unstack`; session 26 measured it only under PDL: 21.99 ms, compile 14.6 s)    (~90 s)
-#   2. inference_gpu_s27_unstack_pdl: the same with `--xla_gpu_enable_pdl=true` (a kernel may start
-#      while the one before it finishes)                                                         (~90 s)
-#   3. inference_gpu_s27_pdl: unrolled, staged (5 spans), PDL                                      (~200 s)
-#   4. inference_gpu_s27: unrolled, staged (5 spans), XLA's defaults                                (~200 s)
+# Steps (results in benchmarks/results/<name>.json). Next call (session 27, call 2). Session 27's call 1
+# (inference_gpu_s27{,_pdl,_unstack,_unstack_pdl}) ran the PDL A/B; earlier: session 26's
+# inference_gpu_s26*, flow_parts_gpu_s26; session 25's flow_kernels_gpu_s25*, inference_gpu_s25*. Retag
+# before a call.
+#   1. inference_gpu_s27_draft: hierarchical `infer` b1, plain, with the right draft of its subtask
+#      (greedy speculative decoding: one backbone pass for the 12 tokens) and with a wrong one; staged
+#      (5 flow spans) plain and with the right draft; layers straight-line, flow steps in a loop     (~300 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}
@@ -43,10 +39,6 @@ step() {  # step NAME NEED_S CMD...: run CMD under the time that is left, if at 
 }
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-step inference_gpu_s27_unstack 90 python benchmarks/inference.py --unstack --batches 1 --skip-infer --tag _s27_unstack
-step inference_gpu_s27_unstack_pdl 90 env XLA_FLAGS=--xla_gpu_enable_pdl=true python benchmarks/inference.py --unstack --batches 1 \
-  --skip-infer --tag _s27_unstack_pdl
-step inference_gpu_s27_pdl 190 env XLA_FLAGS=--xla_gpu_enable_pdl=true python benchmarks/inference.py --unroll --batches 1 --skip-infer \
-  --staged 5 --tag _s27_pdl
-step inference_gpu_s27 190 python benchmarks/inference.py --unroll --batches 1 --skip-infer --staged 5 --tag _s27
+step inference_gpu_s27_draft 200 python benchmarks/inference.py --unstack --batches 1 --draft --staged-infer 5 \
+  --tag _s27_draft
 for s in "${skipped[@]}"; do echo "skipped: $s"; done

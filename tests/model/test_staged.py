@@ -49,7 +49,8 @@ def test_chained_spans_are_integrate():
 @pytest.mark.parametrize(
     ("name", "layout", "cuts"),
     [
-        ("pi05-dummy", "unrolled", (1, 3)),  # the deployment layout: one span, and uneven spans (2, 1, 2)
+        # One span, and uneven spans (2, 1, 2). The unrolled layout: `tests/test_benchmarks.py` (the staged rows).
+        ("pi05-dummy", "unstacked", (1, 3)),
         ("pi05-dummy", "stacked", (2,)),  # the cache read-only, not donated
         ("pi0-dummy", "unstacked", (2,)),
     ],

@@ -91,8 +91,8 @@ def test_lazy_lora_matches_the_merged_model_loss_and_factor_gradients():
     cfg = small_config()
     wrapped, data = wrapped_model(cfg), batch(cfg)
     ab = (wrapped.a, wrapped.b)
-    ref, gref = jax.value_and_grad(factor_loss(materialize, wrapped, data))(ab)
-    got, g = jax.value_and_grad(factor_loss(lazy, wrapped, data))(ab)
+    ref, gref = jax.jit(jax.value_and_grad(factor_loss(materialize, wrapped, data)))(ab)
+    got, g = jax.jit(jax.value_and_grad(factor_loss(lazy, wrapped, data)))(ab)
     assert np.isfinite(float(ref)) and float(ref) > 0
     np.testing.assert_allclose(float(got), float(ref), rtol=1e-5)
     for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(gref), strict=True):
