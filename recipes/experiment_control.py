@@ -144,15 +144,53 @@ def relative_dims(action_dim: int, holonomic: bool, control: str = "joint") -> n
     return m
 
 
+def hand_noise(task: Task, n: int, scale: float, *, seed: int, rho: float = 0.8):
+    """A `demos.rollout` perturbation for the end-effector Panda: temporally correlated noise on the
+    executed hand target (an AR(1) process per episode, correlation `rho` per control step, stationary
+    std s per axis with s drawn uniform in [0, `scale`] m per episode, so some demos stay nearly clean),
+    never on the gripper. It fades out as the expert's target comes near the hand (none within 2 cm,
+    all of it from 10 cm): the transit wanders off the expert's path, the final approach and the grasp
+    stay as precise as the expert's (whose grasp needs the hand within 1.2 cm)."""
+    if control_of(task) != "ee" or task.robot.holonomic_base:
+        raise ValueError(
+            f"hand noise: expected an end-effector controlled static arm, got {task.config.name!r} "
+            f"({control_of(task)} control, {task.robot.name})"
+        )
+    if not scale >= 0:
+        raise ValueError(f"hand noise: expected a scale >= 0 (m), got {scale}")
+    rng = np.random.default_rng(seed)
+    std = rng.uniform(0.0, scale, (n, 1))
+    noise = std * rng.normal(size=(n, 3))  # the process starts in its stationary distribution
+
+    def perturb(t: int, actions: np.ndarray, state: State) -> np.ndarray:
+        nonlocal noise
+        if t:
+            noise = rho * noise + np.sqrt(1.0 - rho**2) * std * rng.normal(size=(n, 3))
+        site = np.asarray(state.data.site_xpos)[:, task.site]
+        far = np.linalg.norm(actions[:, :3] - site, axis=1, keepdims=True)
+        out = np.array(actions, copy=True)
+        out[:, :3] += np.clip((far - 0.02) / 0.08, 0.0, 1.0) * noise
+        return out
+
+    return perturb
+
+
 def generate_demos(
-    task: Task, n: int, *, seed: int, random_target: bool | None = None, target_repeats: int = 1
+    task: Task,
+    n: int,
+    *,
+    seed: int,
+    random_target: bool | None = None,
+    target_repeats: int = 1,
+    noise: float = 0.0,
 ) -> tuple[list[dict], State]:
     """`n` scripted-expert episodes (numpy dicts as `embodiments.sim.demos.generate`) in the task's
     control mode, and the initial states. `random_target` (default: for `language_following` on the
     train split) names a uniformly random item instead of the farthest. `target_repeats` (random
     targets only) records each of `n` scenes that many times, each naming a different item: the same
     pixels then call for different actions, and only the prompt tells them apart (`n * target_repeats`
-    episodes)."""
+    episodes). `noise` > 0 (m): the executed hand targets carry `hand_noise` of that scale while the
+    expert's actions are recorded (DART: the demos show corrections from off-path states)."""
     if random_target is None:
         random_target = task.config.name in RANDOM_TARGET_TASKS and task.config.split == "train"
     if target_repeats != 1 and not (random_target and 1 <= target_repeats <= task.n_items):
@@ -172,6 +210,7 @@ def generate_demos(
         expert=task_expert(task),
         target=target,
         scene_repeats=target_repeats,
+        perturb=hand_noise(task, n * target_repeats, noise, seed=seed + 1) if noise > 0 else None,
     )
 
 

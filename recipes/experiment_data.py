@@ -209,7 +209,10 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
         seed = preset.seed * 1000 + household.names().index(task_name)
         n = preset.demos_for(task_name)
         repeats = preset.target_repeats.get(task_name, 1)
-        eps, initial = experiment_control.generate_demos(task, n, seed=seed, target_repeats=repeats)
+        noise = preset.demo_noise.get(task_name, 0.0)
+        eps, initial = experiment_control.generate_demos(
+            task, n, seed=seed, target_repeats=repeats, noise=noise
+        )
         episodes, vi, web = _record(task, eps, initial, preset, task_name)
         n_open = preset.openings.get(task_name, 0)
         if n_open:
@@ -217,7 +220,7 @@ def generate(preset, data_dir: Path, *, progress: bool = True) -> dict:
             horizon = preset.opening_steps_for(task_name) + preset.action_horizon
             t_open = preset.make_task(task_name, horizon=horizon)
             o_eps, o_init = experiment_control.generate_demos(
-                t_open, n_open, seed=seed + 500, target_repeats=repeats
+                t_open, n_open, seed=seed + 500, target_repeats=repeats, noise=noise
             )
             openings, _, o_web = _record(t_open, o_eps, o_init, preset, f"{task_name}-open", full=False)
             write_episodes(data_dir / f"{kind}-{task_name}-open", openings)

@@ -70,6 +70,10 @@ class Preset:
     # (`experiment_control.generate_demos`), so the same pixels call for different actions and only
     # the prompt tells them apart.
     target_repeats: dict[str, int] = dataclasses.field(default_factory=dict)
+    # Per end-effector task: DART-style noise on the executed hand targets of its demos and openings
+    # (m; each episode's std uniform in [0, scale], `experiment_control.hand_noise`), the expert's own
+    # actions recorded: the demos then show how the expert corrects from off-path states.
+    demo_noise: dict[str, float] = dataclasses.field(default_factory=dict)
     opening_steps: int = 30
     # Per-task override of `opening_steps` (the TIAGo's laundry pick ends ~60-100 steps in: its drive
     # to the item alone takes 24-44).
@@ -174,10 +178,16 @@ class Preset:
             "proprio_tasks",
             "distinct_colours",
             "target_repeats",
+            "demo_noise",
         ):
             unknown = sorted(set(getattr(self, field)) - {t for t, _ in self.tasks})
             if unknown:
                 raise ValueError(f"Preset.{field}: {unknown} are not in Preset.tasks")
+        bad_dn = {
+            t: v for t, v in self.demo_noise.items() if not (isinstance(v, int | float) and 0 <= v <= 0.2)
+        }
+        if bad_dn:
+            raise ValueError(f"Preset.demo_noise: expected scales in [0, 0.2] m, got {bad_dn}")
         if self.openings and self.opening_steps < 1:
             raise ValueError(f"Preset.opening_steps: expected >= 1, got {self.opening_steps}")
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}

@@ -33,6 +33,7 @@ def rollout(
     expert: Callable[[State], tuple[Array, Array, Array]],
     target: np.ndarray | None = None,
     scene_repeats: int = 1,
+    perturb: Callable[[int, np.ndarray, State], np.ndarray] | None = None,
 ) -> tuple[list[dict], State]:
     """`n` episodes of `expert` (one state -> action, subtask kind, item) and the initial states.
 
@@ -41,6 +42,9 @@ def rollout(
     scene (the main job names a random one in its `language_following` demos). `scene_repeats` records
     each of `n // scene_repeats` scenes that many times in a row (episodes `r * i ... r * i + r - 1`
     share one layout and start), e.g. each naming a different item through `target`.
+    `perturb(t, actions, state)` (step, `[n, A]`, the state they act in -> `[n, A]`) changes what the
+    simulator executes while the expert's own actions are recorded (DART-style noise injection: the
+    demos then visit states off the expert's path, labelled with its correction from there).
     Each episode: `images` {camera: uint8 [T, H, W, 3]}, `state` [T, S], `actions` [T, A], `prompt`,
     `subtask` (T strings), `embodiment`, `points`, `max_points`, `success`.
     """
@@ -70,7 +74,7 @@ def rollout(
         actions.append(action)
         kinds.append(kind)
         items.append(item)
-        state = sim.step(state, action)
+        state = sim.step(state, action if perturb is None else perturb(len(actions) - 1, action, state))
     rubric = jax.tree.map(np.asarray, jax.vmap(task.rubric)(state))
     episodes = []
     for i in range(n):
