@@ -116,3 +116,34 @@ def test_demos_name_random_items_in_training_and_random_policy_shapes():
     a = np.asarray(pol({"state": np.zeros((2, 4))}, jax.random.key(0)))
     lo, hi = (np.asarray(w) for w in experiment_control.WORKSPACE)
     assert a.shape == (2, 3, 4) and np.all((a[..., :3] >= lo) & (a[..., :3] <= hi))
+
+
+def test_hand_noise_moves_the_executed_hand_target_only_away_from_it():
+    from types import SimpleNamespace
+
+    task = experiment_control.make_task("language_following", "ee", image_size=8, horizon=1)
+    perturb = experiment_control.hand_noise(task, 3, 0.05, seed=0)
+    site = np.zeros((3, len(task.mj_model.site_bodyid), 3))
+    actions = np.array([[0.3, 0.0, 0.2, 1.0], [0.0, 0.0, 0.01, 0.0], [0.0, 0.0, 0.2, 1.0]], np.float32)
+    before = actions.copy()
+    out = perturb(0, actions, SimpleNamespace(data=SimpleNamespace(site_xpos=site)))
+    np.testing.assert_array_equal(out[:, 3], actions[:, 3])  # the gripper as the expert commands it
+    np.testing.assert_array_equal(out[1], actions[1])  # its target 1 cm from the hand: no noise
+    assert np.abs(out[[0, 2], :3] - actions[[0, 2], :3]).max() > 1e-4  # 20-30 cm away: the full noise
+    np.testing.assert_array_equal(actions, before)  # the recorded actions untouched
+    laundry = experiment_control.make_task("laundry_in_basket", "ee", image_size=8, horizon=1)
+    with pytest.raises(ValueError, match="hand noise: expected an end-effector controlled static arm"):
+        experiment_control.hand_noise(laundry, 2, 0.02, seed=0)
+    with pytest.raises(ValueError, match="hand noise: expected a scale >= 0"):
+        experiment_control.hand_noise(task, 2, -0.01, seed=0)
+
+
+def test_noisy_demos_leave_the_experts_path_and_still_succeed():
+    task = experiment_control.make_task("language_following", "ee", image_size=8, horizon=60)
+    clean, _ = experiment_control.generate_demos(task, 4, seed=2)
+    noisy, _ = experiment_control.generate_demos(task, 4, seed=2, noise=0.04)
+    gap = max(np.abs(a["state"][:, :3] - b["state"][:, :3]).max() for a, b in zip(clean, noisy, strict=True))
+    assert gap > 0.01  # the hand went elsewhere
+    assert sum(e["success"] for e in noisy) >= 3, [e["success"] for e in noisy]
+    zero, _ = experiment_control.generate_demos(task, 4, seed=2, noise=0.0)
+    np.testing.assert_array_equal(zero[0]["actions"], clean[0]["actions"])
