@@ -18,7 +18,8 @@ def test_inference_benchmark_runs_on_the_dummy(tmp_path, monkeypatch):
     monkeypatch.setattr(
         sys,
         "argv",
-        [*argv, "--unroll", "--subtask-tokens", "2", "--staged", "1", "--staged-infer", "1", "--draft", "--tag", "_t"],
+        [*argv, "--unroll", "--subtask-tokens", "2", "--staged", "1", "--staged-infer", "1", "--draft"]
+        + ["--tag", "_t"],
     )
     inference.main()
     out = json.loads((tmp_path / "inference_cpu_t.json").read_text())
@@ -32,7 +33,8 @@ def test_inference_benchmark_runs_on_the_dummy(tmp_path, monkeypatch):
     assert staged["median_ms"] > 0 and staged["max_abs_diff"] < 1e-5
     right, wrong = b1["infer_draft_right"], b1["infer_draft_wrong"]
     assert (right["passes"], wrong["passes"]) == (1, 3) and right["same_subtask"] and wrong["same_subtask"]
-    assert right["max_abs_diff"] < 1e-5 and out["batch_1_staged_infer_right_draft"]["1"]["max_abs_diff"] < 1e-5
+    assert right["max_abs_diff"] < 1e-5
+    assert out["batch_1_staged_infer_right_draft"]["1"]["max_abs_diff"] < 1e-5
 
 
 def test_timeline_finds_the_gaps_inside_each_call():

@@ -49,7 +49,7 @@ def test_chained_spans_are_integrate():
 @pytest.mark.parametrize(
     ("name", "layout", "cuts"),
     [
-        # One span, and uneven spans (2, 1, 2). The unrolled layout: `tests/test_benchmarks.py` (the staged rows).
+        # One span, and uneven spans (2, 1, 2); the unrolled layout: `tests/test_benchmarks.py`.
         ("pi05-dummy", "unstacked", (1, 3)),
         ("pi05-dummy", "stacked", (2,)),  # the cache read-only, not donated
         ("pi0-dummy", "unstacked", (2,)),
