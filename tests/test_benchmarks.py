@@ -15,11 +15,11 @@ def test_inference_benchmark_runs_on_the_dummy(tmp_path, monkeypatch):
 
     monkeypatch.setattr(common, "RESULTS", tmp_path)
     argv = ["inference.py", "--config", "pi05-dummy", "--image-size", "28", "--batches", "1", "--iters", "2"]
+    staged = ["--staged", "1", "--staged-infer", "1", "--draft"]
     monkeypatch.setattr(
         sys,
         "argv",
-        [*argv, "--unroll", "--subtask-tokens", "2", "--staged", "1", "--staged-infer", "1", "--draft"]
-        + ["--tag", "_t"],
+        [*argv, "--unroll", "--subtask-tokens", "2", *staged, "--tag", "_t"],
     )
     inference.main()
     out = json.loads((tmp_path / "inference_cpu_t.json").read_text())
