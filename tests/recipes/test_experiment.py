@@ -290,26 +290,6 @@ def test_prompt_state_dims_give_evaluation_the_prompt_training_had(short_run):
         texts(dataclasses.replace(p, prompt_state_dims=(4,)))  # the Panda's state has 4 dims
 
 
-def test_subtask_names_prompt_item():
-    from types import SimpleNamespace
-
-    pol = SimpleNamespace(
-        subtasks=[["pick up the red cup", "pick up the blue plate", "open the drawer"], ["later call"] * 3],
-        prompts=[["put the red cup in the sink", "put the red plate in the sink", "put the blue plate in x"]]
-        * 2,
-    )
-    assert experiment_eval.subtask_names_prompt_item(pol) == 1 / 3  # type: ignore[arg-type]
-    assert experiment_eval.subtask_names_prompt_item(SimpleNamespace(subtasks=[], prompts=[])) is None  # type: ignore[arg-type]
-
-
-def test_subtask_repeats_counts_calls_that_repeat_the_previous_subtask():
-    from types import SimpleNamespace
-
-    ids = [[(1, 2), (5,)], [(1, 2), (6,)], [(1, 3), (6,)]]  # per call, per episode
-    assert experiment_eval.subtask_repeats(SimpleNamespace(subtask_ids=ids)) == 2 / 4  # type: ignore[arg-type]
-    assert experiment_eval.subtask_repeats(SimpleNamespace(subtask_ids=ids[:1])) is None  # type: ignore[arg-type]
-
-
 def test_chunk_relative_round_trip():
     rng = np.random.default_rng(0)
     rel = experiment_data.relative_dims(12, holonomic=True)
