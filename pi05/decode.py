@@ -136,6 +136,7 @@ def decode_after(
         tokens, cache, passes = _drafted(
             model, draft, n, first, cache, one_token, prefix_slots, n_valid, p, eos, temperature
         )
+        tokens = jnp.where(_after_eos(tokens, eos), jnp.int32(pad_id), tokens)  # as the scan emits them
     else:
 
         def step(carry, xs):
@@ -150,8 +151,6 @@ def decode_after(
         init = (cache, first, jnp.zeros((b,), bool))
         (cache, _, _), tokens = jax.lax.scan(step, init, (jnp.arange(n, dtype=jnp.int32), stacked_keys))
         tokens, passes = tokens.T, n
-    if draft is not None:  # the scan pads after EOS as it goes; the drafted tokens are padded here
-        tokens = jnp.where(_after_eos(tokens, eos), jnp.int32(pad_id), tokens)
     is_eos = tokens == eos
     lengths = jnp.where(jnp.any(is_eos, axis=1), jnp.argmax(is_eos, axis=1) + 1, n).astype(jnp.int32)
     gen_valid = jnp.arange(n)[None, :] < lengths[:, None]
@@ -173,7 +172,7 @@ def _after_eos(tokens: Int[Array, "b n"], eos: Array) -> Bool[Array, "b n"]:
 
 
 def check_draft(draft: Array, b: int, n: int, temperature: float) -> None:
-    """Raises ValueError, naming `draft`, for a draft of the wrong shape or with sampling."""
+    """Raises ValueError, naming `draft`, for a draft of the wrong shape or dtype, or with sampling."""
     if temperature > 0.0:
         raise ValueError(
             f"draft: speculative decoding is greedy only (temperature 0), got temperature {temperature}"
