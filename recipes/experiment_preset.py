@@ -188,6 +188,13 @@ class Preset:
         }
         if bad_dn:
             raise ValueError(f"Preset.demo_noise: expected scales in [0, 0.2] m, got {bad_dn}")
+        kinds = dict(self.tasks)
+        mobile = sorted(t for t in self.demo_noise if kinds.get(t) == "MM")
+        if mobile or (self.demo_noise and self.control != "ee"):
+            raise ValueError(
+                "Preset.demo_noise: expected end-effector controlled static-arm tasks (control 'ee', not "
+                f"MM), got {sorted(self.demo_noise)} with control {self.control!r}"
+            )
         if self.openings and self.opening_steps < 1:
             raise ValueError(f"Preset.opening_steps: expected >= 1, got {self.opening_steps}")
         bad_os = {t: n for t, n in self.task_opening_steps.items() if not (isinstance(n, int) and n >= 1)}

@@ -147,3 +147,19 @@ def test_noisy_demos_leave_the_experts_path_and_still_succeed():
     assert sum(e["success"] for e in noisy) >= 3, [e["success"] for e in noisy]
     zero, _ = experiment_control.generate_demos(task, 4, seed=2, noise=0.0)
     np.testing.assert_array_equal(zero[0]["actions"], clean[0]["actions"])
+
+
+def test_preset_demo_noise_names_what_it_cannot_take():
+    import dataclasses
+
+    from recipes import experiment
+
+    p = experiment.preset("tiny")
+    assert dataclasses.replace(p, demo_noise={"dishes_in_sink": 0.04}).demo_noise == {"dishes_in_sink": 0.04}
+    for bad, match in (
+        ({"laundry_in_basket": 0.02}, r"demo_noise: expected end-effector controlled static-arm tasks"),
+        ({"dishes_in_sink": 0.5}, r"demo_noise: expected scales in \[0, 0.2\] m"),
+        ({"nope": 0.1}, r"demo_noise: \['nope'\] are not in Preset.tasks"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(p, demo_noise=bad)
