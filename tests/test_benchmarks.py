@@ -15,7 +15,9 @@ def test_inference_benchmark_runs_on_the_dummy(tmp_path, monkeypatch):
 
     monkeypatch.setattr(common, "RESULTS", tmp_path)
     argv = ["inference.py", "--config", "pi05-dummy", "--image-size", "28", "--batches", "1", "--iters", "2"]
-    staged = ["--staged", "1", "--staged-infer", "1", "--draft"]
+    # `--staged-infer` (the drafted one too) is left out for time: `StagedInfer` against `infer` is
+    # tests/model/test_staged.py's, and its timing goes through `time_staged` as `--staged` does here.
+    staged = ["--staged", "1", "--draft"]
     monkeypatch.setattr(
         sys,
         "argv",
@@ -29,12 +31,9 @@ def test_inference_benchmark_runs_on_the_dummy(tmp_path, monkeypatch):
     assert b1["kv_gb"] > 0 and b1["floor_ms"] > 0
     staged = out["batch_1_staged"]["1"]
     assert staged["median_ms"] > 0 and staged["max_abs_diff"] < 1e-5
-    staged = out["batch_1_staged_infer"]["1"]
-    assert staged["median_ms"] > 0 and staged["max_abs_diff"] < 1e-5
     right, wrong = b1["infer_draft_right"], b1["infer_draft_wrong"]
     assert (right["passes"], wrong["passes"]) == (1, 3) and right["same_subtask"] and wrong["same_subtask"]
     assert right["max_abs_diff"] < 1e-5
-    assert out["batch_1_staged_infer_right_draft"]["1"]["max_abs_diff"] < 1e-5
 
 
 def test_timeline_finds_the_gaps_inside_each_call():
