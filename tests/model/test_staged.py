@@ -49,8 +49,8 @@ def test_chained_spans_are_integrate():
 @pytest.mark.parametrize(
     ("name", "layout", "cuts"),
     [
-        # One span, and uneven spans (2, 1, 2); the unrolled layout: `tests/test_benchmarks.py`.
-        ("pi05-dummy", "unstacked", (1, 3)),
+        # Uneven spans (2, 1, 2); one span and the unrolled layout: `tests/test_benchmarks.py`.
+        ("pi05-dummy", "unstacked", (3,)),
         ("pi05-dummy", "stacked", (2,)),  # the cache read-only, not donated
         ("pi0-dummy", "unstacked", (2,)),
     ],
