@@ -9,13 +9,13 @@
 # even if a later step is killed. Compiles share a persistent JAX cache (.jaxcache, ignored by git): a
 # second run on the same warm machine skips them.
 #
-# Steps (results in benchmarks/results/<name>.json). Next call (session 27, call 2). Session 27's call 1
-# (inference_gpu_s27{,_pdl,_unstack,_unstack_pdl}) ran the PDL A/B; earlier: session 26's
-# inference_gpu_s26*, flow_parts_gpu_s26; session 25's flow_kernels_gpu_s25*, inference_gpu_s25*. Retag
-# before a call.
+# Steps (results in benchmarks/results/<name>.json). Session 27 ran the queue below: call 1 (H200) the PDL
+# A/B (inference_gpu_s27{_pdl,_unstack,_unstack_pdl}), call 2 (H100) step 1 (inference_gpu_s27_draft);
+# earlier: session 26's inference_gpu_s26*, flow_parts_gpu_s26; session 25's flow_kernels_gpu_s25*,
+# inference_gpu_s25*. Retag before a call, or its results overwrite these.
 #   1. inference_gpu_s27_draft: hierarchical `infer` b1, plain, with the right draft of its subtask
 #      (greedy speculative decoding: one backbone pass for the 12 tokens) and with a wrong one; staged
-#      (5 flow spans) plain and with the right draft; layers straight-line, flow steps in a loop     (~300 s)
+#      (5 flow spans) plain and with the right draft; layers straight-line, flow steps in a loop     (~200 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 budget=${1:-560}

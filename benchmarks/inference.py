@@ -210,11 +210,13 @@ def main():
     n_prompt = min(200, cfg.max_token_len)
 
     sample = jax.jit(lambda m, o, n: pi05.sample_actions(m, o, noise=n, num_steps=10))
-    infer = jax.jit(
-        lambda m, o, n: (
-            pi05.infer(m, o, max_subtask_tokens=args.subtask_tokens, eos_id=-1, noise=n, num_steps=10).actions
-        )
-    )
+    kw = dict(max_subtask_tokens=args.subtask_tokens, eos_id=-1, num_steps=10)
+
+    def infer_fn(m, o, n):  # the actions and the decoded subtask (the right draft for `--draft`)
+        out = pi05.infer(m, o, noise=n, **kw)
+        return out.actions, out.subtask
+
+    infer = jax.jit(infer_fn)
     pre = jax.jit(lambda m, o: prefill(m, o)[2])
     rows, results = (
         [],
@@ -286,16 +288,13 @@ def main():
             r["infer"] = ti
             r["infer_compile_s"] = time.perf_counter() - t0
             common.save(name, results)
-            kw = dict(max_subtask_tokens=args.subtask_tokens, eos_id=-1, num_steps=10)
-            subtask = jax.jit(lambda m, o, n: pi05.infer(m, o, noise=n, **kw).subtask)(model, obs, noise)  # noqa: B023
+            want, subtask = inf_c(model, obs, noise)
             drafts = {"right": subtask, "wrong": jnp.zeros_like(subtask)} if args.draft else {}
             if drafts:
-                want = inf_c(model, obs, noise)
                 r.update(time_drafts(model, obs, noise, drafts, kw, want, args.iters, rows))
                 common.save(name, results)
             for k in counts(args.staged_infer):
                 st = StagedInfer(model, obs, flow_segments=k, **kw)
-                want = inf_c(model, obs, noise)
                 entry = time_staged(
                     st, lambda o, n, st=st: st(o, noise=n).actions, want, obs, noise, args.iters
                 )

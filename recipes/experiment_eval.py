@@ -232,13 +232,10 @@ class VLAPolicy:
                 )
             sub, lengths = np.asarray(sub), np.asarray(lengths)
             text = self.layout.text
-            ids = [
-                [int(t) for t in row[:n] if t != eos and t < text.vocab_size]
-                for row, n in zip(sub, lengths, strict=True)
-            ]
-            self.subtasks.append([text.decode(i) for i in ids])
-            self.subtask_ids.append(
-                [tuple(int(t) for t in row[:n]) for row, n in zip(sub, lengths, strict=True)]
+            raw = [tuple(int(t) for t in row[:n]) for row, n in zip(sub, lengths, strict=True)]
+            self.subtask_ids.append(raw)  # up to and including EOS
+            self.subtasks.append(
+                [text.decode([t for t in r if t != eos and t < text.vocab_size]) for r in raw]
             )
         elif prev is None:  # flat, or expert_hl (its subtask is in the prefix)
             actions = _flat(self.model, o, key, p.flow_steps)
